@@ -1,0 +1,1 @@
+"""rsadapt plugin: cfnet (under construction)."""

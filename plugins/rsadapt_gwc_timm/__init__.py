@@ -1,0 +1,1 @@
+"""rsadapt plugin: gwc_timm (under construction)."""

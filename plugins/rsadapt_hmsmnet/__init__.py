@@ -1,0 +1,1 @@
+"""rsadapt plugin: hmsmnet (under construction)."""

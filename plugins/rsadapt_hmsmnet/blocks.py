@@ -1,0 +1,192 @@
+"""Building blocks of HMSMNet (He et al., 2022): Siamese dilated residual features, signed concat
+cost volumes, 3D hourglasses, channel-attention fusion, softmax(-cost) regression, refinement.
+
+Written from the paper's architecture facts; channel layout is PyTorch's B×C×D×H×W throughout.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# The authors' Keras code uses LeakyReLU(0.2) in the 3D and refinement parts, ReLU in the 2D features.
+LEAKY_SLOPE = 0.2
+
+
+class ConvBnAct2d(nn.Sequential):
+    def __init__(self, in_ch: int, out_ch: int, kernel: int, stride: int = 1, dilation: int = 1,
+                 act: str | None = "relu") -> None:
+        layers: list[nn.Module] = [
+            nn.Conv2d(in_ch, out_ch, kernel, stride, padding=dilation * (kernel - 1) // 2, dilation=dilation,
+                      bias=False),
+            nn.BatchNorm2d(out_ch),
+        ]
+        if act == "relu":
+            layers.append(nn.ReLU(inplace=True))
+        elif act == "leaky":
+            layers.append(nn.LeakyReLU(LEAKY_SLOPE, inplace=True))
+        super().__init__(*layers)
+
+
+class ConvBnAct3d(nn.Sequential):
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1, transposed: bool = False) -> None:
+        if transposed:  # kernel 4, stride 2, padding 1 doubles D, H and W exactly (Keras 'same')
+            conv: nn.Module = nn.ConvTranspose3d(in_ch, out_ch, 4, 2, padding=1, bias=False)
+        else:
+            conv = nn.Conv3d(in_ch, out_ch, 3, stride, padding=1, bias=False)
+        super().__init__(conv, nn.BatchNorm3d(out_ch), nn.LeakyReLU(LEAKY_SLOPE, inplace=True))
+
+
+class ResidualBlock(nn.Module):
+    """Two dilated 3×3 conv+BN (ReLU between), identity shortcut, ReLU after the sum."""
+
+    def __init__(self, channels: int, dilation: int) -> None:
+        super().__init__()
+        self.conv1 = ConvBnAct2d(channels, channels, 3, dilation=dilation, act="relu")
+        self.conv2 = ConvBnAct2d(channels, channels, 3, dilation=dilation, act=None)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.conv2(self.conv1(x)) + x)
+
+
+class FeatureExtractor(nn.Module):
+    """Shared 2D features: 5×5/2 (w) → 5×5/2 (2w) → dilated residual blocks at 2w → three average-pool
+    branches (1/4, 1/8, 1/16) each projected to w channels by a 1×1 conv."""
+
+    def __init__(self, in_chans: int, width: int, dilations: tuple[int, ...]) -> None:
+        super().__init__()
+        self.conv1 = ConvBnAct2d(in_chans, width, 5, stride=2)
+        self.conv2 = ConvBnAct2d(width, 2 * width, 5, stride=2)
+        self.blocks = nn.Sequential(*[ResidualBlock(2 * width, d) for d in dilations])
+        self.branches = nn.ModuleList(nn.Conv2d(2 * width, width, 1) for _ in range(3))
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.blocks(self.conv2(self.conv1(x)))
+        return [branch(F.avg_pool2d(x, pool) if pool > 1 else x)
+                for branch, pool in zip(self.branches, (1, 2, 4))]
+
+
+def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, kmin: int, kmax: int) -> torch.Tensor:
+    """B×2C×D×H×W volume over the signed candidates k ∈ [kmin, kmax) (feature pixels): channel
+    block one is the left feature at x, block two the right feature at x − k (zero outside the image).
+
+    Built without a loop over k: the right map is zero-padded so that every shift is a window of one
+    ``unfold`` view, then the windows are reordered and copied once into the output.
+    """
+    b, c, h, w = left.shape
+    pad_left, pad_right = max(kmax - 1, 0), max(-kmin, 0)
+    padded = F.pad(right, (pad_left, pad_right))
+    windows = padded.unfold(3, w, 1)  # B×C×H×O×W view: windows[..., o, x] = padded[..., o + x]
+    # right[x − k] = padded[x − k + pad_left]  →  window o = pad_left − k, k ascending = o descending.
+    shifted = windows[:, :, :, pad_left - kmax + 1:pad_left - kmin + 1].flip(3).permute(0, 1, 3, 2, 4)
+    volume = left.new_empty(b, 2 * c, kmax - kmin, h, w)
+    volume[:, :c] = left.unsqueeze(2)
+    volume[:, c:] = shifted
+    return volume
+
+
+def _pad_to_multiple_3d(x: torch.Tensor, multiple: int) -> torch.Tensor:
+    d, h, w = x.shape[-3:]
+    pd, ph, pw = (-d) % multiple, (-h) % multiple, (-w) % multiple
+    return F.pad(x, (0, pw, 0, ph, 0, pd)) if pd or ph or pw else x
+
+
+class Hourglass3d(nn.Module):
+    """Encoder-decoder over D×H×W: two 3×3×3 convs at f, two stride-2 stages at 2f, two transposed
+    convs back, with additive skips. Pads D, H, W to multiples of 4 (two halvings) and crops back,
+    so any volume size (a coarse range of one candidate included) is accepted."""
+
+    def __init__(self, in_ch: int, filters: int) -> None:
+        super().__init__()
+        self.conv1 = ConvBnAct3d(in_ch, filters)
+        self.conv2 = ConvBnAct3d(filters, filters)
+        self.conv3 = ConvBnAct3d(filters, 2 * filters, stride=2)
+        self.conv4 = ConvBnAct3d(2 * filters, 2 * filters)
+        self.conv5 = ConvBnAct3d(2 * filters, 2 * filters, stride=2)
+        self.conv6 = ConvBnAct3d(2 * filters, 2 * filters)
+        self.up1 = ConvBnAct3d(2 * filters, 2 * filters, transposed=True)
+        self.up2 = ConvBnAct3d(2 * filters, filters, transposed=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d, h, w = x.shape[-3:]
+        x1 = self.conv2(self.conv1(_pad_to_multiple_3d(x, 4)))
+        x2 = self.conv4(self.conv3(x1))
+        x3 = self.conv6(self.conv5(x2))
+        x4 = self.up1(x3) + x2
+        x5 = self.up2(x4) + x1
+        return x5[:, :, :d, :h, :w]
+
+
+class AttentionFusion(nn.Module):
+    """Coarse-to-fine fusion: the coarse volume is upsampled ×2 (nearest, D, H and W); a channel
+    attention α = σ(MLP(GAP(coarse + fine))) weighs them as α·coarse + (1 − α)·fine."""
+
+    def __init__(self, channels: int, hidden: int | None = None) -> None:
+        super().__init__()
+        hidden = hidden or channels
+        self.fc1 = nn.Linear(channels, hidden)
+        self.fc2 = nn.Linear(hidden, channels)
+
+    def forward(self, coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+        up = F.interpolate(coarse, size=fine.shape[-3:], mode="nearest")
+        squeeze = (up + fine).mean(dim=(2, 3, 4))
+        alpha = torch.sigmoid(self.fc2(F.relu(self.fc1(squeeze))))[:, :, None, None, None]
+        return fine + alpha * (up - fine)  # = α·up + (1 − α)·fine, one fewer full-size product
+
+
+class DisparityRegression(nn.Module):
+    """3×3×3 conv to one cost per candidate, softmax(−cost) over the signed candidates, expectation.
+    ``scale`` converts candidates (feature pixels) to full-resolution pixels."""
+
+    def __init__(self, channels: int, kmin: int, kmax: int, scale: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(channels, 1, 3, padding=1)
+        self.register_buffer("candidates", torch.arange(kmin, kmax, dtype=torch.float32) * scale,
+                             persistent=False)
+
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        cost = self.conv(volume).squeeze(1)  # B×D×H×W
+        prob = torch.softmax(-cost, dim=1)
+        return torch.einsum("bdhw,d->bhw", prob, self.candidates).unsqueeze(1)
+
+
+def central_gradients(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-band gx = I(x+1) − I(x−1), gy = I(y+1) − I(y−1); borders replicate the edge pixel."""
+    padded = F.pad(image, (1, 1, 1, 1), mode="replicate")
+    gx = padded[:, :, 1:-1, 2:] - padded[:, :, 1:-1, :-2]
+    gy = padded[:, :, 2:, 1:-1] - padded[:, :, :-2, 1:-1]
+    return gx, gy
+
+
+class Refinement(nn.Module):
+    """Residual refinement of the upsampled disparity from [disparity, left, gx, gy] through five
+    dilated conv+BN+LeakyReLU layers (dilations 1, 1, 2, 3, 1) and a 3×3 conv to one channel."""
+
+    def __init__(self, in_chans: int, width: int, dilations: tuple[int, ...] = (1, 1, 2, 3, 1)) -> None:
+        super().__init__()
+        layers, ch = [], 1 + 3 * in_chans
+        for d in dilations:
+            layers.append(ConvBnAct2d(ch, width, 3, dilation=d, act="leaky"))
+            ch = width
+        self.convs = nn.Sequential(*layers)
+        self.out = nn.Conv2d(width, 1, 3, padding=1)
+
+    def forward(self, disparity: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+        up = F.interpolate(disparity, size=left.shape[-2:], mode="bilinear", align_corners=False)
+        gx, gy = central_gradients(left)
+        return up + self.out(self.convs(torch.cat([up, left, gx, gy], dim=1)))
+
+
+def adapt_input_conv(weight: torch.Tensor, in_chans: int) -> torch.Tensor:
+    """Convert a first-conv weight O×C×k×k to ``in_chans`` inputs: 3 → 1 sums the bands (a gray
+    image then gives the same response as equal RGB bands); otherwise bands are cycled and rescaled
+    by C / in_chans so the summed response keeps its magnitude."""
+    src = weight.shape[1]
+    if src == in_chans:
+        return weight
+    if in_chans == 1:
+        return weight.sum(dim=1, keepdim=True)
+    reps = math.ceil(in_chans / src)
+    return weight.repeat(1, reps, 1, 1)[:, :in_chans] * (src / in_chans)

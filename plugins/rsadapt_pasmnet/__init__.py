@@ -1,0 +1,1 @@
+"""rsadapt plugin: pasmnet (under construction)."""

@@ -1,0 +1,65 @@
+"""The ``rsadapt`` console script. User errors print one line and exit 2; ``--debug`` shows tracebacks."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .. import __version__
+from ..errors import RsadaptError
+
+# Verb modules, in the order `rsadapt --help` lists them. Each defines
+# ``register(subparsers)`` adding its parser with ``set_defaults(func=run)``; ``run(args) -> int``.
+VERB_MODULES = [
+    "demo", "plugins", "models", "datasets", "inspect", "synth", "metrics", "stats", "convert",
+    "train", "eval", "predict", "study", "zoo",
+]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse's own convention too)
+        self.exit(2, f"rsadapt: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="rsadapt", description="Satellite stereo matching: adapt networks, train, evaluate, predict.")
+    parser.add_argument("--version", action="version", version=f"rsadapt {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB", parser_class=_Parser)
+    for verb in VERB_MODULES:
+        try:
+            module = importlib.import_module(f"rsadapt.cli.cmd_{verb}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"rsadapt.cli.cmd_{verb}":
+                continue  # verb not built in this checkout
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except RsadaptError as exc:
+        if debug:
+            raise
+        print(f"rsadapt: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rsadapt: interrupted", file=sys.stderr)
+        return 130
+
+
+def run() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    run()

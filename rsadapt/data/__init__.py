@@ -1,0 +1,1 @@
+"""Datasets: readers, spec strings, transforms and the synthetic satellite stereo generator."""

@@ -1,0 +1,38 @@
+"""Path checks and format dispatch shared by the readers and writers."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import RsadaptError
+
+TIFF_SUFFIXES = (".tif", ".tiff")
+PNG_SUFFIXES = (".png",)
+JPEG_SUFFIXES = (".jpg", ".jpeg")
+PFM_SUFFIXES = (".pfm",)
+NUMPY_SUFFIXES = (".npz", ".npy")
+IMAGE_SUFFIXES = TIFF_SUFFIXES + PNG_SUFFIXES + JPEG_SUFFIXES + PFM_SUFFIXES + NUMPY_SUFFIXES
+
+
+def existing_file(path) -> Path:
+    """``path`` as a Path; RsadaptError naming it when it is missing or not a file."""
+    p = Path(path)
+    if not p.exists():
+        raise RsadaptError(f"file not found: {p}")
+    if not p.is_file():
+        raise RsadaptError(f"not a file: {p}")
+    return p
+
+
+def suffix_of(path, allowed: tuple[str, ...] = IMAGE_SUFFIXES, what: str = "image") -> str:
+    """Lower-case extension of ``path``; RsadaptError naming the file when it is not one of ``allowed``."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in allowed:
+        raise RsadaptError(f"unsupported {what} extension {suffix or '(none)'!r} for {path} "
+                           f"(expected one of {', '.join(allowed)})")
+    return suffix
+
+
+def output_path(path) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p

@@ -1,0 +1,217 @@
+"""TIFF / GeoTIFF through tifffile: images as H×W×C in their native dtype, float32 disparity with a nodata
+tag, and the GeoTIFF tags carried from an input to an output."""
+from __future__ import annotations
+
+import io as _bytesio
+import math
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import tifffile
+
+from ..errors import RsadaptError
+from ..utils import atomic_write_bytes
+from ._common import existing_file, output_path
+
+# GeoTIFF (and GDAL's nodata) tags carried from inputs to outputs: code -> (name, TIFF data type).
+GEO_TAGS: dict[int, tuple[str, str]] = {
+    33550: ("ModelPixelScale", "d"),
+    33922: ("ModelTiepoint", "d"),
+    34264: ("ModelTransformation", "d"),
+    34735: ("GeoKeyDirectory", "H"),
+    34736: ("GeoDoubleParams", "d"),
+    34737: ("GeoAsciiParams", "s"),
+    42113: ("GDAL_NODATA", "s"),
+}
+_GEO_CODES = {name: code for code, (name, _) in GEO_TAGS.items()}
+GDAL_NODATA = 42113
+
+
+@dataclass
+class ImageInfo:
+    """What a file holds, read from its header where the format allows (TIFF, PNG, PFM, NPZ)."""
+
+    height: int
+    width: int
+    bands: int
+    dtype: str
+    bit_depth: int
+    georef: dict[str, Any] = field(default_factory=dict)
+    nodata: float | None = None  # from a GDAL_NODATA tag, when present
+    format: str = ""
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+@contextmanager
+def open_tiff(path):
+    """``tifffile.TiffFile`` whose every failure (truncated, corrupt, not a TIFF) is an RsadaptError naming the file."""
+    p = existing_file(path)
+    try:
+        tif = tifffile.TiffFile(p)
+    except Exception as exc:  # tifffile raises TiffFileError, ValueError, struct.error, OSError...
+        raise RsadaptError(f"cannot read TIFF {p}: {_one_line(exc)}") from exc
+    try:
+        if not tif.series:
+            raise RsadaptError(f"TIFF {p} holds no image")
+        yield tif
+    except RsadaptError:
+        raise
+    except Exception as exc:  # decoding errors: zlib.error on a truncated strip, short reads...
+        raise RsadaptError(f"cannot read TIFF {p}: {_one_line(exc)}") from exc
+    finally:
+        tif.close()
+
+
+def hwc_order(axes: str) -> tuple[int, int, list[int]]:
+    """Positions of Y, X and the remaining (band-like) axes in a tifffile series' ``axes`` string."""
+    if "Y" not in axes or "X" not in axes:
+        raise RsadaptError(f"TIFF series with axes {axes!r} has no Y/X plane")
+    yi, xi = axes.index("Y"), axes.index("X")
+    return yi, xi, [i for i in range(len(axes)) if i not in (yi, xi)]
+
+
+def to_hwc(arr: np.ndarray, axes: str) -> np.ndarray:
+    """Any tifffile layout (YXS contig, SYX planar, QYX one page per band…) as H×W×C."""
+    yi, xi, rest = hwc_order(axes)
+    arr = np.transpose(arr, [yi, xi, *rest])
+    return arr.reshape(arr.shape[0], arr.shape[1], -1)
+
+
+def _tag_value(tag) -> Any:
+    value = tag.value
+    if isinstance(value, bytes):
+        value = value.decode("ascii", "replace")
+    if isinstance(value, str):
+        return value.rstrip("\x00")
+    if isinstance(value, (tuple, list)):
+        return [v.item() if hasattr(v, "item") else v for v in value]
+    return value.item() if hasattr(value, "item") else value
+
+
+def _georef_of(page) -> dict[str, Any]:
+    out = {}
+    for code, (name, _) in GEO_TAGS.items():
+        tag = page.tags.get(code)
+        if tag is not None:
+            out[name] = _tag_value(tag)
+    return out
+
+
+def parse_nodata_text(text, where: str) -> float | None:
+    """A GDAL_NODATA string as a float (``"-999"``, ``"nan"``, ``"inf"``)."""
+    if text is None:
+        return None
+    try:
+        return float(str(text).strip())
+    except ValueError:
+        raise RsadaptError(f"GDAL_NODATA tag {text!r} of {where} is not a number") from None
+
+
+def read_tiff(path) -> np.ndarray:
+    """The first image of a TIFF as H×W×C in its stored dtype (8/16-bit, float32…; contig or planar)."""
+    with open_tiff(path) as tif:
+        series = tif.series[0]
+        return to_hwc(series.asarray(), series.axes)
+
+
+def read_tiff_with_tags(path) -> tuple[np.ndarray, dict[str, Any]]:
+    """``(H×W×C array, georef dict)`` in one open."""
+    with open_tiff(path) as tif:
+        series = tif.series[0]
+        return to_hwc(series.asarray(), series.axes), _georef_of(tif.pages[0])
+
+
+def tiff_info(path) -> ImageInfo:
+    """Header-only description of a TIFF (no pixel is decoded)."""
+    with open_tiff(path) as tif:
+        series = tif.series[0]
+        yi, xi, rest = hwc_order(series.axes)
+        shape = series.shape
+        bands = int(np.prod([shape[i] for i in rest])) if rest else 1
+        page = tif.pages[0]
+        bits = page.bitspersample
+        georef = _georef_of(page)
+        return ImageInfo(height=int(shape[yi]), width=int(shape[xi]), bands=bands, dtype=str(series.dtype),
+                         bit_depth=int(max(bits) if isinstance(bits, tuple) else bits), georef=georef,
+                         nodata=parse_nodata_text(georef.get("GDAL_NODATA"), str(path)), format="tiff")
+
+
+def read_georef(path) -> dict[str, Any]:
+    """GeoTIFF tags of a TIFF (``{}`` when it has none), keyed by the names of :data:`GEO_TAGS`."""
+    with open_tiff(path) as tif:
+        return _georef_of(tif.pages[0])
+
+
+def georef_extratags(georef: dict[str, Any] | None, *, nodata: float | None = None) -> list[tuple]:
+    """tifffile ``extratags`` writing ``georef`` (names or codes as keys) and, when given, ``nodata``."""
+    tags: dict[int, Any] = {}
+    for key, value in (georef or {}).items():
+        code = key if isinstance(key, int) else _GEO_CODES.get(key)
+        if code not in GEO_TAGS:
+            raise RsadaptError(f"unknown georeference tag {key!r} (known: {', '.join(_GEO_CODES)})")
+        tags[code] = value
+    if nodata is not None:
+        tags[GDAL_NODATA] = format_nodata(nodata)
+    out = []
+    for code, value in sorted(tags.items()):
+        dtype = GEO_TAGS[code][1]
+        if dtype == "s":
+            out.append((code, "s", 0, str(value), True))
+        else:
+            values = tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else (value,)
+            out.append((code, dtype, len(values), values, True))
+    return out
+
+
+def format_nodata(nodata: float) -> str:
+    """GDAL's textual nodata: ``-999``, ``0.5``, ``nan``, ``inf``."""
+    v = float(nodata)
+    if math.isfinite(v) and v == int(v):
+        return str(int(v))
+    return repr(v)
+
+
+def _write(path, data: np.ndarray, **kwargs) -> None:
+    buf = _bytesio.BytesIO()
+    tifffile.imwrite(buf, data, **kwargs)
+    atomic_write_bytes(output_path(path), buf.getvalue())
+
+
+def write_tiff(path, image: np.ndarray, *, georef: dict | None = None, compression: str | None = "deflate",
+               planar: bool = False) -> None:
+    """Write an H×W or H×W×C image in its dtype (bands interleaved, or one plane each with ``planar``)."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.ndim != 3:
+        raise RsadaptError(f"write_tiff({path}): expected H×W or H×W×C, got shape {img.shape}")
+    photometric = "rgb" if img.shape[2] == 3 and img.dtype == np.uint8 else "minisblack"
+    data = np.ascontiguousarray(np.moveaxis(img, 2, 0)) if planar else img
+    if img.shape[2] == 1:
+        data, planar = img[:, :, 0], False
+    _write(path, data, photometric=photometric, compression=compression,
+           planarconfig=("separate" if planar else ("contig" if img.shape[2] > 1 else None)),
+           extratags=georef_extratags(georef))
+
+
+def write_disparity_tiff(path, disp, nodata: float = -999.0, georef: dict | None = None) -> None:
+    """Float32 deflate TIFF of an H×W disparity; non-finite values are written as ``nodata``, which is also
+    stored in the GDAL_NODATA tag (42113). ``georef`` (e.g. from :func:`read_georef`) is carried over."""
+    if type(disp).__module__.startswith("torch"):
+        disp = disp.detach().cpu().numpy()
+    d = np.asarray(disp, dtype=np.float32)
+    squeezed = d.reshape([s for s in d.shape if s != 1]) if d.ndim > 2 else d
+    if squeezed.ndim != 2:
+        raise RsadaptError(f"write_disparity_tiff({path}): expected an H×W disparity, got shape {d.shape}")
+    d = squeezed
+    if nodata is None:
+        nodata = float("nan")
+    d = np.where(np.isfinite(d), d, np.float32(nodata)).astype(np.float32)
+    georef = {k: v for k, v in (georef or {}).items() if k not in ("GDAL_NODATA", GDAL_NODATA)}
+    _write(path, d, photometric="minisblack", compression="deflate",
+           extratags=georef_extratags(georef, nodata=nodata))

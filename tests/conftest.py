@@ -1,0 +1,34 @@
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+US3D = SHARED / "data" / "us3d-jax"
+CONES = SHARED / "data" / "middlebury-cones"
+REFERENCE = SHARED / "reference"
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def require(path: Path) -> Path:
+    """Skip the calling test when a shared/ resource is absent (a user's fresh clone has no shared/)."""
+    if not path.exists():
+        pytest.skip(f"shared data not available: {path} (only present beside the project checkout)")
+    return path
+
+
+@pytest.fixture
+def us3d_dir() -> Path:
+    return require(US3D)
+
+
+@pytest.fixture
+def cones_dir() -> Path:
+    return require(CONES)
+
+
+@pytest.fixture
+def reference_dir() -> Path:
+    return require(REFERENCE)

@@ -55,6 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rsadapt: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `rsadapt ... | head`: the reader went away, nothing is wrong
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 def run() -> None:

@@ -182,7 +182,8 @@ def _write(path, data: np.ndarray, **kwargs) -> None:
     atomic_write_bytes(output_path(path), buf.getvalue())
 
 
-def write_tiff(path, image: np.ndarray, *, georef: dict | None = None, compression: str | None = "deflate",
+# Compression 8 ("Adobe deflate") is the deflate code GDAL and libtiff write; tifffile's "deflate" is the legacy 32946.
+def write_tiff(path, image: np.ndarray, *, georef: dict | None = None, compression: str | None = "adobe_deflate",
                planar: bool = False) -> None:
     """Write an H×W or H×W×C image in its dtype (bands interleaved, or one plane each with ``planar``)."""
     img = np.asarray(image)
@@ -213,5 +214,5 @@ def write_disparity_tiff(path, disp, nodata: float = -999.0, georef: dict | None
         nodata = float("nan")
     d = np.where(np.isfinite(d), d, np.float32(nodata)).astype(np.float32)
     georef = {k: v for k, v in (georef or {}).items() if k not in ("GDAL_NODATA", GDAL_NODATA)}
-    _write(path, d, photometric="minisblack", compression="deflate",
+    _write(path, d, photometric="minisblack", compression="adobe_deflate",
            extratags=georef_extratags(georef, nodata=nodata))

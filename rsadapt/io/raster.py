@@ -1,0 +1,132 @@
+"""Windowed reading of scenes too large to load whole.
+
+Three strategies, picked per file: an uncompressed contiguous TIFF is memory-mapped (a window touches only
+its own bytes); a compressed single-page TIFF decodes only the strips / tiles the window overlaps; anything
+else (multi-page compressed series, non-TIFF formats) is read whole once and sliced (``mode == "whole"``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import tifffile
+
+from ..errors import RsadaptError
+from ._common import TIFF_SUFFIXES, existing_file, suffix_of
+from .readers import read_image
+from .tiff import _one_line, hwc_order, to_hwc
+
+
+class Raster:
+    """A lazily read H×W×C image; use :func:`open_raster`. ``mode`` is ``memmap``, ``segments`` or ``whole``."""
+
+    def __init__(self, path):
+        self.path = existing_file(path)
+        self._tif = None
+        self._memmap = None
+        self._whole = None
+        self._page = None
+        if suffix_of(self.path) in TIFF_SUFFIXES:
+            self._open_tiff()
+        else:
+            self._whole = read_image(self.path)
+            self.mode = "whole"
+            self.shape = self._whole.shape
+            self.dtype = self._whole.dtype
+
+    def _open_tiff(self) -> None:
+        try:
+            self._tif = tifffile.TiffFile(self.path)
+            series = self._tif.series[0]
+        except Exception as exc:
+            raise RsadaptError(f"cannot read TIFF {self.path}: {_one_line(exc)}") from exc
+        self._axes = series.axes
+        yi, xi, rest = hwc_order(series.axes)
+        self.shape = (series.shape[yi], series.shape[xi], int(np.prod([series.shape[i] for i in rest])) if rest else 1)
+        self.dtype = np.dtype(series.dtype)
+        page = series.pages[0] if len(series.pages) == 1 else None
+        if series.dataoffset is not None:  # uncompressed and contiguous on disk
+            self._memmap = tifffile.memmap(self.path, series=0, mode="r")
+            self.mode = "memmap"
+        elif page is not None and getattr(page, "imagedepth", 1) == 1:
+            self._page = page
+            self.mode = "segments"
+        else:
+            self._whole = self._guarded(lambda: to_hwc(series.asarray(), series.axes))
+            self.mode = "whole"
+
+    def _guarded(self, fn):
+        try:
+            return fn()
+        except RsadaptError:
+            raise
+        except Exception as exc:  # truncated strip, corrupt deflate stream...
+            raise RsadaptError(f"cannot read TIFF {self.path}: {_one_line(exc)}") from exc
+
+    def read_window(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """Rows ``[y0, y1)`` and columns ``[x0, x1)`` as an (y1−y0)×(x1−x0)×C array in the stored dtype."""
+        h, w = self.shape[:2]
+        if not (0 <= y0 < y1 <= h and 0 <= x0 < x1 <= w):
+            raise RsadaptError(f"window rows [{y0}, {y1}) cols [{x0}, {x1}) outside {self.path} of size {h}x{w}")
+        if self._whole is not None:
+            return self._whole[y0:y1, x0:x1].copy()
+        if self._memmap is not None:
+            yi, xi, _ = hwc_order(self._axes)
+            index = [slice(None)] * self._memmap.ndim
+            index[yi], index[xi] = slice(y0, y1), slice(x0, x1)
+            return np.ascontiguousarray(to_hwc(self._guarded(lambda: self._memmap[tuple(index)]), self._axes))
+        return self._guarded(lambda: self._read_segments(y0, y1, x0, x1))
+
+    def _read_segments(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        page = self._page
+        out = np.empty((y1 - y0, x1 - x0, self.shape[2]), dtype=self.dtype)
+        planar = page.planarconfig == 2 and self.shape[2] > 1
+        planes = self.shape[2] if planar else 1
+        per_plane = len(page.dataoffsets) // planes
+        if page.is_tiled:
+            seg_h, seg_w = page.tilelength, page.tilewidth
+        else:
+            seg_h, seg_w = page.rowsperstrip, self.shape[1]
+        seg_h = min(seg_h, self.shape[0])
+        n_cols = -(-self.shape[1] // seg_w)
+        fh = self._tif.filehandle
+        for plane in range(planes):
+            for row in range(y0 // seg_h, (y1 - 1) // seg_h + 1):
+                for col in range(x0 // seg_w, (x1 - 1) // seg_w + 1):
+                    index = plane * per_plane + row * n_cols + col
+                    fh.seek(page.dataoffsets[index])
+                    raw = fh.read(page.databytecounts[index])
+                    if len(raw) != page.databytecounts[index]:
+                        raise RsadaptError(f"cannot read TIFF {self.path}: truncated, segment {index} is short")
+                    segment = page.decode(raw, index)[0][0]  # L×W×S (edge tiles are padded)
+                    sy, sx = row * seg_h, col * seg_w
+                    ty0, ty1 = max(y0, sy), min(y1, sy + segment.shape[0], self.shape[0])
+                    tx0, tx1 = max(x0, sx), min(x1, sx + segment.shape[1], self.shape[1])
+                    block = segment[ty0 - sy:ty1 - sy, tx0 - sx:tx1 - sx]
+                    target = out[ty0 - y0:ty1 - y0, tx0 - x0:tx1 - x0]
+                    if planar:
+                        target[..., plane] = block[..., 0]
+                    else:
+                        target[...] = block
+        return out
+
+    def read(self) -> np.ndarray:
+        return self.read_window(0, self.shape[0], 0, self.shape[1])
+
+    def close(self) -> None:
+        self._memmap = None
+        if self._tif is not None:
+            self._tif.close()
+            self._tif = None
+
+    def __enter__(self) -> "Raster":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Raster({str(self.path)!r}, shape={self.shape}, dtype={self.dtype}, mode={self.mode!r})"
+
+
+def open_raster(path) -> Raster:
+    """A :class:`Raster` for windowed reads (``with open_raster(p) as r: r.read_window(y0, y1, x0, x1)``)."""
+    return Raster(path)

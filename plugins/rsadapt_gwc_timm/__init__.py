@@ -1,1 +1,25 @@
-"""rsadapt plugin: gwc_timm (under construction)."""
+"""rsadapt plugin: gwc_timm, a compact group-wise-correlation network on a timm (or built-in) backbone.
+
+Positive ranges [0, maxdisp) only, on purpose: ``rsadapt.adapt`` makes it signed by shifting the right view.
+"""
+from rsadapt import Capabilities, hookimpl
+
+__version__ = "0.1.0"
+
+# Train mode returns [stem regression, hourglass regression] (GwcNet-style deep supervision).
+LOSS_WEIGHTS = (0.5, 1.0)
+CAPABILITIES = Capabilities(signed_range=False, divisor=16, range_divisor=4, band_counts=None,
+                            default_range=(0, 64))
+
+_VARIANTS = {
+    "gwc_timm": "GwcNet-style net on a timm features_only backbone (resnet18; built-in one without timm)",
+    "gwc_timm_lite": "gwc_timm with the built-in backbone at ~1/4 width, trainable on 2 CPU cores",
+    "gwc_timm_tiny": "gwc_timm, tiny built-in backbone (tests)",
+}
+
+
+@hookimpl
+def rsadapt_register_models(registry):
+    for name, description in _VARIANTS.items():
+        registry.register(name, f"rsadapt_gwc_timm.model:{name}", capabilities=CAPABILITIES,
+                          description=description, family="gwc_timm", loss_weights=LOSS_WEIGHTS)

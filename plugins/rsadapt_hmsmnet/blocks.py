@@ -116,7 +116,9 @@ class Hourglass3d(nn.Module):
         x3 = self.conv6(self.conv5(x2))
         x4 = self.up1(x3) + x2
         x5 = self.up2(x4) + x1
-        return x5[:, :, :d, :h, :w]
+        if x5.shape[-3:] == (d, h, w):
+            return x5
+        return x5[:, :, :d, :h, :w].contiguous()  # a strided view would push the next conv off oneDNN
 
 
 class AttentionFusion(nn.Module):

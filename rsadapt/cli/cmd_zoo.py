@@ -1,0 +1,67 @@
+"""``rsadapt zoo list [--json] | info TAG | verify [TAG ...]``: the model zoo."""
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("zoo", help="list, describe and verify zoo models")
+    zsub = p.add_subparsers(dest="zoo_cmd", metavar="CMD")
+    lst = zsub.add_parser("list", help="zoo tags on the search path")
+    lst.add_argument("--json", action="store_true", help="print JSON")
+    info = zsub.add_parser("info", help="print a model card")
+    info.add_argument("tag", help="arch.tag, local-dir:DIR or a directory")
+    ver = zsub.add_parser("verify", help="check the sha256 of every (or the named) zoo model")
+    ver.add_argument("tags", nargs="*", help="tags to verify (default: all)")
+    p.set_defaults(func=run, _zoo_parser=p)
+
+
+def run(args) -> int:
+    from .. import zoo
+    from ..card import ModelCard
+    from ..errors import RsadaptError
+
+    if args.zoo_cmd == "list":
+        rows = []
+        for tag in zoo.list_tags():
+            directory = zoo.resolve(tag)
+            try:
+                row = zoo.card_summary(ModelCard.load(directory / zoo.CARD_FILE))
+            except RsadaptError as exc:
+                row = {"name": tag, "error": str(exc)}
+            rows.append({**row, "path": str(directory)})
+        if args.json:
+            print(json.dumps(rows, indent=2))
+            return 0
+        if not rows:
+            print(f"no zoo models on the search path ({', '.join(str(p) for p in zoo.search_path())})")
+            return 0
+        print(f"{'name':<28} {'range':<12} {'bands':>5} {'strategy':<8} {'norm':<8} {'manner':<12} {'MB':>6}")
+        for r in rows:
+            if "error" in r:
+                print(f"{r['name']:<28} INVALID: {r['error']}")
+                continue
+            rng = f"[{r['disp_range'][0]}, {r['disp_range'][1]})"
+            print(f"{r['name']:<28} {rng:<12} {r['in_chans']:>5} {r['range_strategy']:<8} {r['normalization']:<8} "
+                  f"{r['manner']:<12} {r['size'] / 1e6:>6.2f}")
+        return 0
+    if args.zoo_cmd == "info":
+        directory = zoo.resolve(args.tag)
+        print(ModelCard.load(directory / zoo.CARD_FILE).to_json(), end="")
+        return 0
+    if args.zoo_cmd == "verify":
+        tags = args.tags or zoo.list_tags()
+        failures = 0
+        for tag in tags:
+            try:
+                card = zoo.verify_dir(zoo.resolve(tag))
+                print(f"ok      {tag}  sha256 {card.weights.sha256[:16]}…  {card.weights.size} bytes")
+            except RsadaptError as exc:
+                failures += 1
+                print(f"FAILED  {tag}: {exc}")
+        if failures:
+            raise RsadaptError(f"zoo verify: {failures} of {len(tags)} models failed")
+        print(f"{len(tags)} model(s) verified")
+        return 0
+    args._zoo_parser.print_help()
+    return 2

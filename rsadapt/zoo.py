@@ -1,0 +1,211 @@
+"""The model zoo: ``<dir>/card.json`` + ``<dir>/model.safetensors`` per model, the directory named
+after the full name ``arch.tag``.
+
+Search path for a tag: the ``zoo/`` folder of the installation, then each folder of
+``RSADAPT_ZOO_PATH`` (``os.pathsep``-separated); ``local-dir:DIR`` (or any path) names a directory
+directly. The weights' sha256 and size are checked against the card *before* anything is loaded;
+loading is strict; the card's adapter settings are applied, so what comes back is a ``SatelliteModel``.
+"""
+from __future__ import annotations
+
+import copy
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .card import ModelCard, Training, Weights
+from .errors import RsadaptError
+from .utils import atomic_write_bytes, sha256_file
+
+CARD_FILE = "card.json"
+WEIGHTS_FILE = "model.safetensors"
+ZOO_PATH_ENV = "RSADAPT_ZOO_PATH"
+LOCAL_PREFIX = "local-dir:"
+_STORAGE_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def builtin_zoo_dir() -> Path:
+    import rsadapt
+
+    return Path(rsadapt.__file__).resolve().parents[1] / "zoo"
+
+
+def search_path() -> list[Path]:
+    dirs = [builtin_zoo_dir()]
+    dirs += [Path(p).expanduser() for p in os.environ.get(ZOO_PATH_ENV, "").split(os.pathsep) if p.strip()]
+    return dirs
+
+
+def _tag_dirs() -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for root in search_path():
+        if not root.is_dir():
+            continue
+        for child in sorted(root.iterdir()):
+            if "." in child.name and (child / CARD_FILE).is_file():
+                found.setdefault(child.name, child)  # earlier search-path entries win
+    return found
+
+
+def list_tags() -> list[str]:
+    """Every ``arch.tag`` found on the search path (cards are not validated here; see ``verify_dir``)."""
+    return sorted(_tag_dirs())
+
+
+def resolve(name: str | Path) -> Path:
+    """The directory of a zoo tag, a ``local-dir:DIR`` or a directory path."""
+    text = str(name)
+    if text.startswith(LOCAL_PREFIX):
+        path = Path(text[len(LOCAL_PREFIX):]).expanduser()
+        if not (path / CARD_FILE).is_file():
+            raise RsadaptError(f"{path}: no {CARD_FILE} in this directory (from {text!r})")
+        return path
+    tags = _tag_dirs()
+    if text in tags:
+        return tags[text]
+    path = Path(text).expanduser()
+    if path.is_dir() and (path / CARD_FILE).is_file():
+        return path
+    if "/" in text or os.sep in text:
+        raise RsadaptError(f"{path}: not a model directory (needs {CARD_FILE} and {WEIGHTS_FILE})")
+    arch = text.partition(".")[0]
+    close = [t for t in tags if t.startswith(arch + ".")]
+    hint = f"; available for {arch}: {', '.join(close)}" if close else f"; known tags: {', '.join(tags) or 'none'}"
+    raise RsadaptError(f"unknown zoo tag {text!r}{hint} (searched {', '.join(str(p) for p in search_path())})")
+
+
+def verify_dir(directory: str | Path) -> ModelCard:
+    """Load and validate the card, then check the weights' size and sha256 against it."""
+    directory = Path(directory)
+    card = ModelCard.load(directory / CARD_FILE)
+    weights = directory / (card.weights.file or WEIGHTS_FILE)
+    if not weights.is_file():
+        raise RsadaptError(f"{weights}: weights file missing (card {directory / CARD_FILE})")
+    if not card.weights.sha256:
+        raise RsadaptError(f"{directory / CARD_FILE}: weights.sha256 is empty; refusing unverifiable weights")
+    size = weights.stat().st_size
+    if card.weights.size and size != card.weights.size:
+        raise RsadaptError(f"{weights}: size {size} bytes does not match the card's {card.weights.size}; "
+                           f"refusing to load")
+    digest = sha256_file(weights)
+    if digest != card.weights.sha256:
+        raise RsadaptError(f"{weights}: sha256 {digest[:12]}… does not match the card's "
+                           f"{card.weights.sha256[:12]}…; refusing to load")
+    return card
+
+
+def check_state_dict(module: torch.nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
+    """Strict key/shape comparison with a one-line message naming the first culprits."""
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    shaped = [k for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape)]
+    if not (missing or unexpected or shaped):
+        return
+    parts = []
+    if missing:
+        parts.append(f"{len(missing)} missing (first: {', '.join(missing[:3])})")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected (first: {', '.join(unexpected[:3])})")
+    if shaped:
+        k = shaped[0]
+        parts.append(f"{len(shaped)} mis-shaped (first: {k} {tuple(state[k].shape)} vs model {tuple(expected[k].shape)})")
+    raise RsadaptError(f"{where}: weights do not fit {type(module).__name__}: {'; '.join(parts)}")
+
+
+def load_weights_into(network: torch.nn.Module, path: Path, dtype: str = "float32") -> None:
+    from safetensors.torch import load_file
+
+    try:
+        state = load_file(str(path))
+    except Exception as exc:  # noqa: BLE001 - a corrupt file is a user error
+        raise RsadaptError(f"{path}: not a readable safetensors file: {exc}") from None
+    if dtype != "float32":
+        state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    check_state_dict(network, state, str(path))
+    network.load_state_dict(state, strict=True)
+
+
+def load_model(name: str | Path, *, pretrained: bool = True, disp_range=None, in_chans: int | None = None,
+               **arch_overrides: Any):
+    """Rebuild the adapted model a card describes; with ``pretrained`` verify then load its weights.
+
+    ``disp_range`` may replace the card's (the plugins' weights do not depend on the range);
+    ``in_chans`` must match the card when given; ``arch_overrides`` update the card's arch_kwargs.
+    """
+    from .adapter.model import build_from_card
+
+    directory = resolve(name)
+    card = verify_dir(directory) if pretrained else ModelCard.load(directory / CARD_FILE)
+    if in_chans is not None and int(in_chans) != card.in_chans:
+        raise RsadaptError(f"{directory / CARD_FILE}: model takes in_chans={card.in_chans}, not {in_chans}")
+    if disp_range is not None:
+        from .api import check_disp_range
+
+        card = copy.deepcopy(card)
+        card.disp_range = list(check_disp_range(disp_range))
+        if card.range_strategy == "native" and card.disp_range[0] < 0:
+            from .plugins import get_host
+
+            host = get_host()
+            if card.arch in host.models and not host.models.get(card.arch).capabilities.signed_range:
+                card.range_strategy = "shift"
+    if arch_overrides:
+        card = copy.deepcopy(card)
+        card.arch_kwargs = {**card.arch_kwargs, **arch_overrides}
+    model = build_from_card(card)
+    if pretrained:
+        load_weights_into(model.network, directory / card.weights.file, card.weights.dtype)
+    model.zoo_dir = str(directory)
+    return model
+
+
+def save_pretrained(model, directory: str | Path, *, tag: str | None = None, training: Training | dict | None = None,
+                    metrics: dict | None = None, dtype: str = "float32", source: str | None = None,
+                    description: str | None = None) -> Path:
+    """Write ``model.safetensors`` then ``card.json`` (each atomically) for a ``SatelliteModel``."""
+    from safetensors.torch import save
+
+    from .adapter.model import SatelliteModel
+
+    if not isinstance(model, SatelliteModel):
+        raise RsadaptError(f"save_pretrained needs an adapted model (rsadapt.adapt), got {type(model).__name__}")
+    if dtype not in _STORAGE_DTYPES:
+        raise RsadaptError(f"save_pretrained: dtype {dtype!r} not one of {', '.join(_STORAGE_DTYPES)}")
+    directory = Path(directory)
+    card = copy.deepcopy(model.card)
+    if tag is not None:
+        card.tag = tag
+    if training is not None:
+        card.training = training if isinstance(training, Training) else Training(**training)
+    if metrics is not None:
+        card.metrics = dict(metrics)
+    if source is not None:
+        card.source = source
+    if description is not None:
+        card.description = description
+    storage = _STORAGE_DTYPES[dtype]
+    # clone: safetensors refuses tensors sharing storage; cast floats only (BN counters stay int64).
+    state = {k: (v.detach().to(storage) if v.is_floating_point() else v.detach()).contiguous().clone().cpu()
+             for k, v in model.network.state_dict().items()}
+    blob = save(state, metadata={"format": "pt", "arch": card.arch})
+    import hashlib
+
+    card.weights = Weights(file=WEIGHTS_FILE, sha256=hashlib.sha256(blob).hexdigest(), size=len(blob), dtype=dtype)
+    ModelCard.from_dict(card.to_dict(), where=f"{directory / CARD_FILE}")  # never write an invalid card
+    atomic_write_bytes(directory / WEIGHTS_FILE, blob)
+    card.save(directory / CARD_FILE)
+    return directory
+
+
+def card_summary(card: ModelCard) -> dict[str, Any]:
+    return {"name": card.name, "arch": card.arch, "disp_range": card.disp_range, "in_chans": card.in_chans,
+            "range_strategy": card.range_strategy, "normalization": card.normalization.mode,
+            "manner": card.training.manner, "weights_dtype": card.weights.dtype, "size": card.weights.size,
+            "metrics": card.metrics, "description": card.description}
+
+
+__all__ = ["search_path", "list_tags", "resolve", "verify_dir", "load_model", "save_pretrained", "check_state_dict",
+           "card_summary", "builtin_zoo_dir", "ZOO_PATH_ENV"]

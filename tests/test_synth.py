@@ -166,3 +166,15 @@ def test_synth_spec_and_us3d_round_trip(tmp_path):
     np.testing.assert_array_equal(msi[1]["left"].permute(1, 2, 0).numpy(), gen.msi_left.astype(np.float32))
     meta = json.loads((tmp_path / "rsadapt_metadata.json").read_text())
     assert meta["tiles"]["CND_WV3_000004"]["region"] == "cn-dense"
+
+
+def test_comma_lists_draw_only_the_named_presets():
+    import rsadapt
+
+    ds = rsadapt.load_dataset("synth:us-suburban,rural+wv3,geoeye:12:3?size=48")
+    cities = {ds[i]["meta"]["city"] for i in range(len(ds))}
+    sensors = {ds[i]["meta"]["sensor"] for i in range(len(ds))}
+    assert cities == {"us-suburban", "rural"}
+    assert sensors == {"WorldView-3", "GeoEye-1"}
+    with pytest.raises(rsadapt.RsadaptError, match="'downtown'"):
+        rsadapt.load_dataset("synth:us-suburban,downtown:2")

@@ -103,12 +103,20 @@ def _to_dn(image, sensor: SensorPreset, rng, gain=1.0, gamma=1.0, blur=None):
 
 
 def pick_region_sensor(region: str, sensor: str | None, seed: int) -> tuple[str, str]:
-    """The presets a pair uses: ``mixed`` draws the region (and the sensor when none is given) from
-    the seed, a region alone takes its default sensor."""
-    if region == "mixed":
-        draw = np.random.default_rng([seed, 7])
-        region = list(REGIONS)[int(draw.integers(len(REGIONS)))]
-        sensor = sensor or list(SENSORS)[int(draw.integers(len(SENSORS)))]
+    """The presets a pair uses: ``mixed`` (or a comma list of regions) draws the region, and a missing
+    sensor (or a comma list of sensors) draws the sensor, from the seed; a region alone takes its
+    default sensor."""
+    regions = list(REGIONS) if region == "mixed" else region.split(",")
+    sensors = sensor.split(",") if sensor else None
+    draw = np.random.default_rng([seed, 7])
+    if region == "mixed" or len(regions) > 1:
+        region = regions[int(draw.integers(len(regions)))]
+        if sensors is None:
+            sensors = list(SENSORS)
+    if sensors is not None and len(sensors) > 1:
+        sensor = sensors[int(draw.integers(len(sensors)))]
+    elif sensors:
+        sensor = sensors[0]
     if region not in REGIONS:
         raise RsadaptError(f"synth: unknown region preset {region!r} (known: {', '.join(REGIONS)}, mixed)")
     sensor = sensor or DEFAULT_SENSOR[region]

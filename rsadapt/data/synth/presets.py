@@ -108,14 +108,18 @@ def n_bands(sensor: SensorPreset) -> int:
 
 
 def resolve_preset(text: str) -> tuple[str, str | None]:
-    """``REGION``, ``REGION+SENSOR`` or ``mixed`` → (region or 'mixed', sensor or None)."""
+    """``REGION``, ``REGION+SENSOR``, ``mixed`` or comma lists (``us-suburban,rural+wv3,geoeye``: each
+    pair draws its region and sensor from the lists) → (region(s) or 'mixed', sensor(s) or None)."""
     region, _, sensor = text.partition("+")
-    region = region.strip().lower()
-    if region != "mixed" and region not in REGIONS:
-        raise RsadaptError(f"synth: unknown region preset {region!r} (known: {', '.join(REGIONS)}, mixed)")
-    if sensor and sensor.lower() not in SENSORS:
-        raise RsadaptError(f"synth: unknown sensor preset {sensor!r} (known: {', '.join(SENSORS)})")
-    return region, (sensor.lower() or None)
+    regions = [r.strip().lower() for r in region.split(",")]
+    for r in regions:
+        if (r != "mixed" or len(regions) > 1) and r not in REGIONS:
+            raise RsadaptError(f"synth: unknown region preset {r!r} (known: {', '.join(REGIONS)}, mixed)")
+    sensors = [s.strip().lower() for s in sensor.split(",")] if sensor else []
+    for s in sensors:
+        if s not in SENSORS:
+            raise RsadaptError(f"synth: unknown sensor preset {s!r} (known: {', '.join(SENSORS)})")
+    return ",".join(regions), (",".join(sensors) or None)
 
 
 def sensor_with(sensor: SensorPreset, **changes) -> SensorPreset:

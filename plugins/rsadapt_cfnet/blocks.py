@@ -1,0 +1,254 @@
+"""CFNet building blocks: 2D feature network, 3D hourglasses and classification heads.
+
+Module names and nesting follow the authors' state_dict (``cfnet_state_dict_shapes.json``) so their
+checkpoints load strictly: a ``Sequential`` index in a key (``conv1.0.0``) is a position here too.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding) -> torch.Tensor:
+    """3D convolution that always takes oneDNN on CPU float32: PyTorch's backend heuristic sends batch-1
+    volumes with N·C·D·H ≤ 20480 to its native kernel, 4–40× slower for CFNet's cost volumes."""
+    if (x.device.type == "cpu" and x.dtype == torch.float32 and weight.shape[-1] > 1
+            and torch.backends.mkldnn.is_available()):
+        return torch.ops.aten.mkldnn_convolution(x.contiguous(), weight, bias, list(padding), list(stride),
+                                                 [1, 1, 1], 1)
+    return F.conv3d(x, weight, bias, stride, padding)
+
+
+def _folded(conv_weight: torch.Tensor, bn: nn.modules.batchnorm._BatchNorm, out_dim: int = 0):
+    """Conv weight and bias with an eval-mode BatchNorm folded in (one pass over the output, not two)."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    shape = [1] * conv_weight.dim()
+    shape[out_dim] = -1
+    return conv_weight * scale.view(shape), bn.bias - bn.running_mean * scale
+
+
+class Conv3d(nn.Conv3d):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return conv3d(x, self.weight, self.bias, self.stride, self.padding)
+
+
+class ConvBN2d(nn.Sequential):
+    """``Sequential(conv, bn)`` (state_dict keys ``.0``/``.1``) with BN folded into the conv in eval mode."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv, bn = self[0], self[1]
+        if bn.training:
+            return bn(conv(x))
+        weight, bias = _folded(conv.weight, bn)
+        return F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation)
+
+
+class ConvBN3d(nn.Sequential):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv, bn = self[0], self[1]
+        if bn.training:
+            return bn(conv(x))
+        weight, bias = _folded(conv.weight, bn)
+        return conv3d(x, weight, bias, conv.stride, conv.padding)
+
+
+class DeconvBN3d(nn.Sequential):
+    """Stride-2 transposed 3D conv + BN that exactly doubles D, H and W."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        deconv, bn = self[0], self[1]
+        if bn.training:
+            return bn(deconv(x))
+        weight, bias = _folded(deconv.weight, bn, out_dim=1)  # transposed weights are in×out×k…
+        return F.conv_transpose3d(x, weight, bias, deconv.stride, deconv.padding, deconv.output_padding)
+
+
+def conv_bn(in_ch: int, out_ch: int, kernel: int, stride: int, pad: int, dilation: int = 1) -> ConvBN2d:
+    padding = dilation if dilation > 1 else pad
+    return ConvBN2d(nn.Conv2d(in_ch, out_ch, kernel, stride, padding, dilation, bias=False), nn.BatchNorm2d(out_ch))
+
+
+def conv_bn_3d(in_ch: int, out_ch: int, kernel: int, stride: int, pad: int) -> ConvBN3d:
+    return ConvBN3d(Conv3d(in_ch, out_ch, kernel, stride, pad, bias=False), nn.BatchNorm3d(out_ch))
+
+
+def deconv_bn_3d(in_ch: int, out_ch: int) -> DeconvBN3d:
+    return DeconvBN3d(nn.ConvTranspose3d(in_ch, out_ch, 3, padding=1, output_padding=1, stride=2, bias=False),
+                      nn.BatchNorm3d(out_ch))
+
+
+class BasicBlock(nn.Module):
+    """Residual block without an activation after the sum (as in GwcNet / CFNet)."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Sequential(conv_bn(in_ch, out_ch, 3, stride, 1), nn.Mish(inplace=True))
+        self.conv2 = conv_bn(out_ch, out_ch, 3, 1, 1)
+        self.downsample = None
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = ConvBN2d(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.conv2(self.conv1(x))
+        return out + (self.downsample(x) if self.downsample is not None else x)
+
+
+class ConvBNLeaky(nn.Module):
+    """1×1 conv + BN + LeakyReLU(0.1): one pyramid-pooling path (HSM / ICNet lineage)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.cbr_unit = nn.Sequential(nn.Conv2d(channels, channels, 1, 1, 0, bias=False), nn.BatchNorm2d(channels),
+                                      nn.LeakyReLU(0.1, inplace=True))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv, bn, act = self.cbr_unit
+        y = conv(x)
+        if bn.training and y.shape[0] * y.shape[2] * y.shape[3] == 1:
+            # one pooled value per channel (batch 1, global path) has no batch statistics: use the running ones
+            y = F.batch_norm(y, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+        else:
+            y = bn(y)
+        return act(y)
+
+
+class PyramidPooling(nn.Module):
+    """Four average-pooling paths summed onto the input (ICNet 'sum' fusion), kernel sizes from the map size."""
+
+    def __init__(self, channels: int, levels: int = 4) -> None:
+        super().__init__()
+        self.path_module_list = nn.ModuleList([ConvBNLeaky(channels) for _ in range(levels)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[2:]
+        levels = len(self.path_module_list)
+        # pool sizes 1 … min(h, w)//2 (coarsest path first); clamped at 1 so tiny maps still work
+        sizes = [max(int(p), 1) for p in np.linspace(1, max(min(h, w) // 2, 1), levels, dtype=int)][::-1]
+        total = x
+        for size, path in zip(sizes, self.path_module_list):
+            kernel = (max(h // size, 1), max(w // size, 1))
+            pooled = path(F.avg_pool2d(x, kernel, stride=kernel))
+            total = total + 0.25 * F.interpolate(pooled, size=(h, w), mode="bilinear", align_corners=False)
+        return F.relu(total / 2.0)
+
+
+def _upconv(in_ch: int, out_ch: int) -> nn.Sequential:
+    return nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), conv_bn(in_ch, out_ch, 3, 1, 1),
+                         nn.Mish(inplace=True))
+
+
+def _iconv(in_ch: int, out_ch: int) -> nn.Sequential:
+    return nn.Sequential(conv_bn(in_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True))
+
+
+def _head(in_ch: int, mid_ch: int, out_ch: int) -> nn.Sequential:
+    return nn.Sequential(conv_bn(in_ch, mid_ch, 3, 1, 1), nn.Mish(inplace=True), nn.Conv2d(mid_ch, out_ch, 1, bias=False))
+
+
+class FeatureExtraction(nn.Module):
+    """Shared U-shaped feature net; returns gw/concat features at 1/2 … 1/32 (keys ``gw2``…``concat6``)."""
+
+    def __init__(self, in_chans: int, stem: int, blocks: tuple[int, ...], gw: tuple[int, ...],
+                 concat: tuple[int, ...], concat_mid: tuple[int, ...]) -> None:
+        super().__init__()
+        c2, c3, c4, c5, c6 = blocks
+        self.firstconv = nn.Sequential(conv_bn(in_chans, stem, 3, 2, 1), nn.Mish(inplace=True),
+                                       conv_bn(stem, stem, 3, 1, 1), nn.Mish(inplace=True),
+                                       conv_bn(stem, stem, 3, 1, 1), nn.Mish(inplace=True))
+        self.layer2 = nn.Sequential(BasicBlock(stem, c2, 1))
+        self.layer3 = nn.Sequential(BasicBlock(c2, c3, 2))
+        self.layer4 = nn.Sequential(BasicBlock(c3, c4, 2))
+        self.layer5 = nn.Sequential(BasicBlock(c4, c5, 2))
+        self.layer6 = nn.Sequential(BasicBlock(c5, c6, 2))
+        self.pyramid_pooling = PyramidPooling(c6)
+        self.upconv6, self.iconv5 = _upconv(c6, c5), _iconv(2 * c5, c5)
+        self.upconv5, self.iconv4 = _upconv(c5, c4), _iconv(2 * c4, c4)
+        self.upconv4, self.iconv3 = _upconv(c4, c3), _iconv(2 * c3, c3)
+        self.upconv3, self.iconv2 = _upconv(c3, c2), _iconv(2 * c2, c2)
+        for i, ch in enumerate((c2, c3, c4, c5, c6)):
+            setattr(self, f"gw{i + 2}", _head(ch, gw[i], gw[i]))
+        for i, ch in enumerate((c2, c3, c4, c5, c6)):
+            setattr(self, f"concat{i + 2}", _head(ch, concat_mid[i], concat[i]))
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        x2 = self.layer2(self.firstconv(x))
+        x3 = self.layer3(x2)
+        x4 = self.layer4(x3)
+        x5 = self.layer5(x4)
+        x6 = self.pyramid_pooling(self.layer6(x5))
+        d5 = self.iconv5(torch.cat((x5, self.upconv6(x6)), 1))
+        d4 = self.iconv4(torch.cat((x4, self.upconv5(d5)), 1))
+        d3 = self.iconv3(torch.cat((x3, self.upconv4(d4)), 1))
+        d2 = self.iconv2(torch.cat((x2, self.upconv3(d3)), 1))
+        maps = {2: d2, 3: d3, 4: d4, 5: d5, 6: x6}
+        out = {f"gw{k}": getattr(self, f"gw{k}")(v) for k, v in maps.items()}
+        out.update({f"concat{k}": getattr(self, f"concat{k}")(v) for k, v in maps.items()})
+        return out
+
+
+def residual_pair(in_ch: int, out_ch: int) -> tuple[nn.Sequential, nn.Sequential]:
+    """Two 3D conv pairs: the first ends in Mish, the second is added to its input (``dres0``/``dres1``)."""
+    first = nn.Sequential(conv_bn_3d(in_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True),
+                          conv_bn_3d(out_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True))
+    second = nn.Sequential(conv_bn_3d(out_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True),
+                           conv_bn_3d(out_ch, out_ch, 3, 1, 1))
+    return first, second
+
+
+class Hourglass(nn.Module):
+    """GwcNet 3D hourglass: two stride-2 levels (D, H, W each divisible by 4) with 1×1 skip redirections."""
+
+    def __init__(self, ch: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Sequential(conv_bn_3d(ch, 2 * ch, 3, 2, 1), nn.Mish(inplace=True))
+        self.conv2 = nn.Sequential(conv_bn_3d(2 * ch, 2 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv3 = nn.Sequential(conv_bn_3d(2 * ch, 4 * ch, 3, 2, 1), nn.Mish(inplace=True))
+        self.conv4 = nn.Sequential(conv_bn_3d(4 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv5 = deconv_bn_3d(4 * ch, 2 * ch)
+        self.conv6 = deconv_bn_3d(2 * ch, ch)
+        self.redir1 = conv_bn_3d(ch, ch, 1, 1, 0)
+        self.redir2 = conv_bn_3d(2 * ch, 2 * ch, 1, 1, 0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv2 = self.conv2(self.conv1(x))
+        conv4 = self.conv4(self.conv3(conv2))
+        conv5 = F.mish(self.conv5(conv4) + self.redir2(conv2))
+        return F.mish(self.conv6(conv5) + self.redir1(x))
+
+
+class HourglassUp(nn.Module):
+    """CFNet fusion encoder-decoder: the 1/8 volume is downsampled and merged with the 1/16 and 1/32 volumes.
+
+    ``combine3`` and ``redir3`` exist in the authors' model without being used; they are kept so that
+    checkpoints load with ``strict=True`` (they receive no gradient).
+    """
+
+    def __init__(self, ch: int) -> None:
+        super().__init__()
+        self.conv1 = Conv3d(ch, 2 * ch, 3, stride=2, padding=1, bias=False)
+        self.conv2 = nn.Sequential(conv_bn_3d(2 * ch, 2 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv3 = Conv3d(2 * ch, 4 * ch, 3, stride=2, padding=1, bias=False)
+        self.conv4 = nn.Sequential(conv_bn_3d(4 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv8 = deconv_bn_3d(4 * ch, 2 * ch)
+        self.conv9 = deconv_bn_3d(2 * ch, ch)
+        self.combine1 = nn.Sequential(conv_bn_3d(4 * ch, 2 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.combine2 = nn.Sequential(conv_bn_3d(6 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.combine3 = nn.Sequential(conv_bn_3d(6 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.redir1 = conv_bn_3d(ch, ch, 1, 1, 0)
+        self.redir2 = conv_bn_3d(2 * ch, 2 * ch, 1, 1, 0)
+        self.redir3 = conv_bn_3d(4 * ch, 4 * ch, 1, 1, 0)
+
+    def forward(self, x: torch.Tensor, volume16: torch.Tensor, volume32: torch.Tensor) -> torch.Tensor:
+        down16 = self.combine1(torch.cat((F.mish(self.conv1(x)), volume16), 1))
+        conv2 = self.conv2(down16)
+        down32 = self.combine2(torch.cat((F.mish(self.conv3(conv2)), volume32), 1))
+        conv4 = self.conv4(down32)
+        conv8 = F.mish(self.conv8(conv4) + self.redir2(conv2))
+        return F.mish(self.conv9(conv8) + self.redir1(x))
+
+
+def classifier(ch: int) -> nn.Sequential:
+    """3D conv head turning a cost feature volume into one matching cost per candidate."""
+    return nn.Sequential(conv_bn_3d(ch, ch, 3, 1, 1), nn.Mish(inplace=True), Conv3d(ch, 1, 3, 1, 1, bias=False))

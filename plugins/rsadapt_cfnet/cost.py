@@ -1,0 +1,135 @@
+"""Cost volumes and disparity sampling for CFNet, over signed candidate sets, without Python loops
+over disparities.
+
+Units: every function works in pixels *of the resolution it is given* (a 1/4 map's disparities are in
+1/4-resolution pixels); the model converts to full-resolution values at its outputs.
+Convention: a left pixel at column x matches the right pixel at column x − d.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def _shifted_right_reversed(right: torch.Tensor, first: int, count: int) -> torch.Tensor:
+    """View B×C×D×H×W of ``right`` shifted by the candidates in *decreasing* order ``last … first``,
+    zero where x − d leaves the image. One padded copy plus ``unfold`` (a strided view): increasing
+    candidates would need a negative stride, so callers flip the (smaller) finished volume instead."""
+    width = right.shape[-1]
+    last = first + count - 1
+    pad_left, pad_right = max(last, 0), max(-first, 0)
+    padded = F.pad(right, (pad_left, pad_right))
+    # window j starts at padded column j: element [j, x] = right[x + j - pad_left], i.e. d = pad_left - j
+    windows = padded.unfold(3, width, 1)  # B×C×H×J×W
+    offset = pad_left - last
+    return windows[:, :, :, offset:offset + count].permute(0, 1, 3, 2, 4)
+
+
+def candidate_mask(first: int, count: int, width: int, device, dtype) -> torch.Tensor:
+    """D×W mask, 1 where the candidate x − d falls inside the right image."""
+    x = torch.arange(width, device=device)
+    d = torch.arange(first, first + count, device=device)
+    xr = x[None, :] - d[:, None]
+    return ((xr >= 0) & (xr < width)).to(dtype)
+
+
+def _groupwise_reversed(left, right, first, count, groups):
+    b, c, h, w = left.shape
+    prod = left.unsqueeze(2) * _shifted_right_reversed(right, first, count)  # the one B×C×D×H×W temporary
+    return prod.view(b, groups, c // groups, count, h, w).mean(2)
+
+
+def _concat_reversed(left, right, first, count):
+    mask = candidate_mask(first, count, left.shape[-1], left.device, left.dtype).flip(0)
+    left_part = left.unsqueeze(2) * mask[None, None, :, None, :]
+    return torch.cat((left_part, _shifted_right_reversed(right, first, count)), 1)
+
+
+def groupwise_volume(left: torch.Tensor, right: torch.Tensor, first: int, count: int, groups: int) -> torch.Tensor:
+    """Group-wise correlation B×G×D×H×W over integer candidates ``first … first+count-1`` (mean over
+    each group's channels, 0 where the match is outside the right image)."""
+    return _groupwise_reversed(left, right, first, count, groups).flip(2)
+
+
+def concat_volume(left: torch.Tensor, right: torch.Tensor, first: int, count: int) -> torch.Tensor:
+    """Concatenation volume B×2C×D×H×W; both halves are 0 where the match is outside the right image."""
+    return _concat_reversed(left, right, first, count).flip(2)
+
+
+def fused_volume(left: dict, right: dict, level: int, first: int, count: int, groups: int) -> torch.Tensor:
+    """[group-wise correlation, concat] volume of feature level ``level`` (level k is at 1/2^(k−1))."""
+    gwc = _groupwise_reversed(left[f"gw{level}"], right[f"gw{level}"], first, count, groups)
+    cat = _concat_reversed(left[f"concat{level}"], right[f"concat{level}"], first, count)
+    return torch.cat((gwc, cat), 1).flip(2)
+
+
+def warp_right(right: torch.Tensor, samples: torch.Tensor, bilinear: bool) -> torch.Tensor:
+    """Right features at x − samples: B×C×N×H×W for per-pixel samples B×N×H×W, zero outside the image.
+
+    Nearest sampling of integer samples equals the authors' integer gather; bilinear sampling keeps
+    fractional samples and passes gradients to them.
+    """
+    b, c, h, w = right.shape
+    n = samples.shape[1]
+    xs = torch.arange(w, device=right.device, dtype=right.dtype).view(1, 1, 1, w)
+    ys = torch.arange(h, device=right.device, dtype=right.dtype).view(1, 1, h, 1)
+    gx = (xs - samples) * (2.0 / max(w - 1, 1)) - 1.0
+    gy = (ys * (2.0 / max(h - 1, 1)) - 1.0).expand_as(gx)
+    grid = torch.stack((gx, gy), -1).view(b, n * h, w, 2)
+    warped = F.grid_sample(right, grid, mode="bilinear" if bilinear else "nearest", padding_mode="zeros",
+                           align_corners=True)
+    return warped.view(b, c, n, h, w)
+
+
+def cascade_volume(left: dict, right: dict, level: int, samples: torch.Tensor, groups: int,
+                   bilinear: bool) -> torch.Tensor:
+    """[group-wise correlation, concat(left, warped right), sample values] over per-pixel samples."""
+    gl, gr = left[f"gw{level}"], right[f"gw{level}"]
+    b, c, h, w = gl.shape
+    n = samples.shape[1]
+    warped = warp_right(gr, samples, bilinear)
+    if warped.requires_grad:
+        warped = warped * gl.unsqueeze(2)
+    else:  # inference: reuse the warped buffer
+        warped.mul_(gl.unsqueeze(2))
+    gwc = warped.view(b, groups, c // groups, n, h, w).mean(2)
+    cl, cr = left[f"concat{level}"], right[f"concat{level}"]
+    cat_left = cl.unsqueeze(2).expand(-1, -1, n, -1, -1)
+    return torch.cat((gwc, cat_left, warp_right(cr, samples, bilinear), samples.unsqueeze(1)), 1)
+
+
+def regress_grid(logits: torch.Tensor, first: int):
+    """Soft-argmax over the candidate grid ``first + k``: (probabilities, disparity B×1×H×W)."""
+    prob = F.softmax(logits, dim=1)
+    values = torch.arange(first, first + logits.shape[1], device=logits.device, dtype=logits.dtype)
+    disp = (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)
+    return prob, disp, values.view(1, -1, 1, 1)
+
+
+def regress_samples(logits: torch.Tensor, samples: torch.Tensor):
+    prob = F.softmax(logits, dim=1)
+    return prob, (prob * samples).sum(1, keepdim=True)
+
+
+def spread(prob: torch.Tensor, values: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """Standard deviation of the candidate distribution around ``centre`` (the uncertainty σ)."""
+    variance = (prob * (values - centre) ** 2).sum(1, keepdim=True)
+    return variance.clamp_min(1e-12).sqrt()  # clamp: finite gradient where the distribution is a peak
+
+
+def search_range(lower: torch.Tensor, upper: torch.Tensor, min_width: float, lo: float, hi: float):
+    """Widen [lower, upper] symmetrically to at least ``min_width`` and clamp it to [lo, hi]."""
+    deficit = torch.clamp(min_width - (upper - lower), min=0) / 2.0
+    return (lower - deficit).clamp(lo, hi), (upper + deficit).clamp(lo, hi)
+
+
+def uniform_samples(lower: torch.Tensor, upper: torch.Tensor, inner: int, integer: bool) -> torch.Tensor:
+    """``inner`` evenly spaced samples strictly inside [lower, upper] plus both ends: B×(inner+2)×H×W.
+
+    ``integer`` reproduces the authors' cast to whole pixels (floor, which equals their truncation on
+    their non-negative ranges) and cuts the gradient to the range parameters, as theirs does.
+    """
+    steps = torch.arange(1, inner + 1, device=lower.device, dtype=lower.dtype).view(1, -1, 1, 1)
+    inside = lower + (upper - lower) / (inner + 1) * steps
+    samples = torch.cat((lower, inside, upper), 1)
+    return samples.detach().floor() if integer else samples

@@ -1,0 +1,294 @@
+"""CFNet (Shen et al., CVPR 2021, "Cascade and Fused Cost Volume for Robust Stereo Matching") over
+signed disparity ranges.
+
+Fused stage: group-wise + concat volumes at 1/8, 1/16, 1/32 on a fixed candidate grid, merged by an
+encoder-decoder (``combine1``) and a hourglass (``dres3``). Cascade: at 1/4 then 1/2 the search range
+is the previous prediction d̂ ± ((s + 1)·σ + ε) with learnable s (``gamma_s*``) and ε (``beta_s*``),
+sampled per pixel and scored by two hourglasses each.
+
+Ranges: ``disp_range=(dmin, dmax)`` (full-resolution px, half-open) may be negative. The fused grid
+needs whole candidates at 1/32, so it covers ``disp_range`` rounded outward to multiples of 32
+(``self.fused_range``); the cascade clamps its ranges to the requested ``[dmin, dmax)`` itself, so
+final predictions stay inside it. ``disp_range=(0, 256)`` is the authors' ``maxdisp=256`` exactly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rsadapt import ScalePrediction, StereoOutput
+from rsadapt.api import check_disp_range
+from rsadapt.errors import RsadaptError
+
+from . import cost
+from .blocks import FeatureExtraction, Hourglass, HourglassUp, classifier, residual_pair
+
+DIVISOR = 32  # five stride-2 levels in the feature net
+RANGE_DIVISOR = 32  # the 1/32 volume needs whole candidates
+FIRST_CONV_KEY = "feature_extraction.firstconv.0.0.weight"
+# the authors' loss weights: stage (fused, cascade 1/4, cascade 1/2) × output within a stage
+STAGE_WEIGHTS = (0.5, 1.0, 2.0)
+OUTPUT_WEIGHTS = (0.5, 0.7, 1.0)
+LOSS_WEIGHTS = tuple(round(s * o, 4) for s in STAGE_WEIGHTS for o in OUTPUT_WEIGHTS)
+
+
+@dataclass(frozen=True)
+class CFNetConfig:
+    """Widths of every part; the defaults are the published network."""
+
+    stem: int = 32
+    blocks: tuple[int, ...] = (64, 128, 192, 256, 512)  # 1/2 … 1/32
+    groups: int = 40  # group-wise correlation groups (the 1/2 stage uses half)
+    gw_per_group: tuple[int, ...] = (4, 4, 4, 8, 8)  # gw channels = groups_at_level × this
+    concat: tuple[int, ...] = (6, 12, 12, 12, 12)
+    concat_mid: tuple[int, ...] = (32, 128, 128, 128, 128)
+    fused_ch: int = 32
+    cascade4_ch: int = 32
+    cascade2_ch: int = 16
+    samples4: int = 14  # inner samples at 1/4 (+ both range ends)
+    samples2: int = 10  # inner samples at 1/2 (+ both range ends)
+
+    def scaled(self, width: float) -> CFNetConfig:
+        """Same structure, every width × ``width`` (groups kept even so the 1/2 stage can halve them)."""
+        if not (isinstance(width, (int, float)) and 0 < width <= 4):
+            raise RsadaptError(f"cfnet: width must be in (0, 4], got {width!r}")
+
+        def ch(c: int) -> int:
+            return max(1, int(round(c * width)))
+
+        return replace(self, stem=ch(self.stem), blocks=tuple(ch(c) for c in self.blocks),
+                       groups=max(2, 2 * int(round(self.groups / 2 * width))),
+                       concat=tuple(ch(c) for c in self.concat), concat_mid=tuple(ch(c) for c in self.concat_mid),
+                       fused_ch=ch(self.fused_ch), cascade4_ch=ch(self.cascade4_ch), cascade2_ch=ch(self.cascade2_ch))
+
+    @property
+    def gw(self) -> tuple[int, ...]:
+        groups = (self.groups // 2,) + (self.groups,) * 4
+        return tuple(g * m for g, m in zip(groups, self.gw_per_group))
+
+    def validate(self) -> None:
+        for name in ("samples4", "samples2"):
+            n = getattr(self, name)
+            if not isinstance(n, int) or n < 2 or (n + 2) % 4:
+                raise RsadaptError(f"cfnet: {name}={n!r}: samples + 2 must be a positive multiple of 4 (hourglass)")
+        if self.groups < 2 or self.groups % 2:
+            raise RsadaptError(f"cfnet: groups={self.groups!r} must be even and ≥ 2")
+
+
+def fused_grid(disp_range: tuple[int, int]) -> tuple[int, int]:
+    """``disp_range`` rounded outward to multiples of RANGE_DIVISOR."""
+    dmin, dmax = disp_range
+    return (math.floor(dmin / RANGE_DIVISOR) * RANGE_DIVISOR, math.ceil(dmax / RANGE_DIVISOR) * RANGE_DIVISOR)
+
+
+class CFNet(nn.Module):
+    def __init__(self, disp_range=(0, 256), in_chans: int = 3, config: CFNetConfig | None = None,
+                 differentiable_range: bool = False) -> None:
+        super().__init__()
+        config = config or CFNetConfig()
+        config.validate()
+        if not isinstance(in_chans, int) or in_chans < 1:
+            raise RsadaptError(f"cfnet: in_chans must be a positive integer, got {in_chans!r}")
+        self.disp_range = check_disp_range(disp_range, "cfnet disp_range")
+        self.fused_range = fused_grid(self.disp_range)
+        self.in_chans = in_chans
+        self.config = config
+        self.differentiable_range = bool(differentiable_range)
+        # The original casts cascade samples to integers, so s and ε receive no gradient there.
+        self.nondifferentiable_parameters = () if self.differentiable_range else (
+            "gamma_s3", "beta_s3", "gamma_s2", "beta_s2")
+        c = config
+        # declared first: the authors' state_dict lists them first
+        self.gamma_s3 = nn.Parameter(torch.zeros(1))
+        self.beta_s3 = nn.Parameter(torch.zeros(1))
+        self.gamma_s2 = nn.Parameter(torch.zeros(1))
+        self.beta_s2 = nn.Parameter(torch.zeros(1))
+        self.feature_extraction = FeatureExtraction(in_chans, c.stem, c.blocks, c.gw, c.concat, c.concat_mid)
+        vol8, vol16, vol32 = (c.groups + 2 * c.concat[i] for i in (2, 3, 4))
+        self.dres0, self.dres1 = residual_pair(vol8, c.fused_ch)
+        self.dres0_5, self.dres1_5 = residual_pair(vol16, 2 * c.fused_ch)
+        self.dres0_6, self.dres1_6 = residual_pair(vol32, 2 * c.fused_ch)
+        self.combine1 = HourglassUp(c.fused_ch)
+        self.dres3 = Hourglass(c.fused_ch)
+        for tag, ch, vol in (("s3", c.cascade4_ch, c.groups + 2 * c.concat[1] + 1),
+                             ("s2", c.cascade2_ch, c.groups // 2 + 2 * c.concat[0] + 1)):
+            first, second = residual_pair(vol, ch)
+            setattr(self, f"confidence0_{tag}", first)
+            setattr(self, f"confidence1_{tag}", second)
+            setattr(self, f"confidence2_{tag}", Hourglass(ch))
+            setattr(self, f"confidence3_{tag}", Hourglass(ch))
+        for tag, ch in (("s3", c.cascade4_ch), ("s2", c.cascade2_ch)):
+            for head in ("classif0", "classif1", "classifmid"):
+                setattr(self, f"confidence_{head}_{tag}", classifier(ch))
+        self.classif0, self.classif1, self.classif2 = (classifier(c.fused_ch) for _ in range(3))
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # He-style normal init of convolutions by fan-out of the kernel, BN at identity (GwcNet lineage)
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d)):
+                n = math.prod(m.kernel_size) * m.out_channels
+                nn.init.normal_(m.weight, 0.0, math.sqrt(2.0 / n))
+            elif isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d)):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    # -- forward -----------------------------------------------------------------------------------
+    def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
+        if left.dim() != 4 or left.shape != right.shape:
+            raise RsadaptError(f"cfnet: left and right must both be B×C×H×W of one shape, got "
+                               f"{tuple(left.shape)} and {tuple(right.shape)}")
+        if left.shape[1] != self.in_chans:
+            raise RsadaptError(f"cfnet: built for in_chans={self.in_chans}, got {left.shape[1]} bands")
+
+    def _features(self, left: torch.Tensor, right: torch.Tensor):
+        if self.training:  # separate passes: BatchNorm statistics per view, as the authors train
+            return self.feature_extraction(left), self.feature_extraction(right)
+        both = self.feature_extraction(torch.cat((left, right), 0))
+        b = left.shape[0]
+        return {k: v[:b] for k, v in both.items()}, {k: v[b:] for k, v in both.items()}
+
+    def _fused_stage(self, fl: dict, fr: dict, outputs: list):
+        c = self.config
+        first8 = self.fused_range[0] // 8
+        count8 = (self.fused_range[1] - self.fused_range[0]) // 8
+        volumes = [cost.fused_volume(fl, fr, level, first8 // 2 ** i, count8 // 2 ** i, c.groups)
+                   for i, level in enumerate((4, 5, 6))]
+        costs = []
+        for (first, second), volume in zip(((self.dres0, self.dres1), (self.dres0_5, self.dres1_5),
+                                            (self.dres0_6, self.dres1_6)), volumes):
+            x = first(volume)
+            costs.append(second(x) + x)
+        merged = self.combine1(*costs)
+        refined = self.dres3(merged)
+        prob, disp, values = cost.regress_grid(self.classif2(refined).squeeze(1), first8)
+        if self.training:
+            for head, volume in ((self.classif0, costs[0]), (self.classif1, merged)):
+                outputs.append(cost.regress_grid(head(volume).squeeze(1), first8)[1])
+            outputs.append(disp)
+        return prob, disp, values
+
+    def _next_range(self, prob, disp, values, gamma, beta, size, scale: int, inner: int):
+        """Samples at the next (2× finer) level from d̂ ± ((s + 1)σ + ε) of this level."""
+        centre = disp.detach()
+        half_width = (gamma + 1) * cost.spread(prob, values, centre) + beta
+        lower = F.interpolate((centre - half_width) * 2, size, mode="bilinear", align_corners=True)
+        upper = F.interpolate((centre + half_width) * 2, size, mode="bilinear", align_corners=True)
+        lo, hi = self.disp_range[0] / scale, self.disp_range[1] / scale - 1
+        lower, upper = cost.search_range(lower, upper, inner + 1, lo, hi)
+        return cost.uniform_samples(lower, upper, inner, integer=not self.differentiable_range)
+
+    def _cascade_stage(self, tag: str, level: int, groups: int, fl: dict, fr: dict, samples, outputs: list):
+        volume = cost.cascade_volume(fl, fr, level, samples, groups, bilinear=self.differentiable_range)
+        x = getattr(self, f"confidence0_{tag}")(volume)
+        cost0 = getattr(self, f"confidence1_{tag}")(x) + x
+        mid = getattr(self, f"confidence2_{tag}")(cost0)
+        out = getattr(self, f"confidence3_{tag}")(mid)
+        prob, disp = cost.regress_samples(getattr(self, f"confidence_classif1_{tag}")(out).squeeze(1), samples)
+        if self.training:
+            for head, vol in (("classif0", cost0), ("classifmid", mid)):
+                logits = getattr(self, f"confidence_{head}_{tag}")(vol).squeeze(1)
+                outputs.append(cost.regress_samples(logits, samples)[1])
+            outputs.append(disp)
+        return prob, disp
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
+        self._check_inputs(left, right)
+        h, w = left.shape[-2:]
+        hp, wp = -(-h // DIVISOR) * DIVISOR, -(-w // DIVISOR) * DIVISOR
+        if (hp, wp) != (h, w):  # zero padding at the bottom and right keeps column indices unchanged
+            left = F.pad(left, (0, wp - w, 0, hp - h))
+            right = F.pad(right, (0, wp - w, 0, hp - h))
+        fl, fr = self._features(left, right)
+        c = self.config
+        raw: list[torch.Tensor] = []
+        prob8, disp8, values8 = self._fused_stage(fl, fr, raw)
+        samples4 = self._next_range(prob8, disp8, values8, self.gamma_s3, self.beta_s3, (hp // 4, wp // 4), 4,
+                                    c.samples4)
+        prob4, disp4 = self._cascade_stage("s3", 3, c.groups, fl, fr, samples4, raw)
+        samples2 = self._next_range(prob4, disp4, samples4, self.gamma_s2, self.beta_s2, (hp // 2, wp // 2), 2,
+                                    c.samples2)
+        prob2, disp2 = self._cascade_stage("s2", 2, c.groups // 2, fl, fr, samples2, raw)
+
+        final = F.interpolate(disp2 * 2, (hp, wp), mode="bilinear", align_corners=True)[..., :h, :w]
+        sigma2 = cost.spread(prob2, samples2, disp2.detach()) * 2
+        extras = {"uncertainty": F.interpolate(sigma2, (hp, wp), mode="bilinear", align_corners=True)[..., :h, :w],
+                  "fused_range": self.fused_range}
+        multiscale = []
+        if self.training:
+            stages = (("fused", 8, ("pre", "hg1", "hg2")), ("cascade4", 4, ("pre", "hg1", "hg2")),
+                      ("cascade2", 2, ("pre", "hg1", "hg2")))
+            names = [(f"{stage}.{out}", s) for stage, s, outs in stages for out in outs]
+            for (name, s), disp in zip(names, raw):
+                multiscale.append(ScalePrediction((disp * s)[..., :-(-h // s), :-(-w // s)], s, name))
+        return StereoOutput(final, multiscale, extras)
+
+
+# -- checkpoints -------------------------------------------------------------------------------------
+def _adapt_first_conv(weight: torch.Tensor, in_chans: int) -> torch.Tensor:
+    """Input-band adaptation of a first-conv weight (timm's rule): 1 band sums the source bands; N bands
+    repeat them cyclically and rescale so a constant image gives the same response."""
+    src = weight.shape[1]
+    if in_chans == src:
+        return weight
+    if in_chans == 1:
+        return weight.sum(1, keepdim=True)
+    reps = -(-in_chans // src)
+    return weight.repeat(1, reps, 1, 1)[:, :in_chans] * (src / in_chans)
+
+
+def load_checkpoint_state_dict(model: CFNet, state_dict: dict, source: str = "checkpoint") -> CFNet:
+    """Load the authors' (or our) weights strictly, after unwrapping ``{"model": …}``, dropping the
+    DataParallel ``module.`` prefix and adapting the first conv to ``model.in_chans``."""
+    for key in ("model", "state_dict"):
+        if isinstance(state_dict.get(key), dict):
+            state_dict = state_dict[key]
+    sd = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
+    if FIRST_CONV_KEY in sd:
+        sd[FIRST_CONV_KEY] = _adapt_first_conv(sd[FIRST_CONV_KEY], model.in_chans)
+    own = model.state_dict()
+    missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
+    if missing or unexpected:
+        raise RsadaptError(f"{source}: does not match cfnet: {len(missing)} missing keys (e.g. {missing[:2]}), "
+                           f"{len(unexpected)} unexpected (e.g. {unexpected[:2]})")
+    wrong = [k for k in own if tuple(own[k].shape) != tuple(sd[k].shape)]
+    if wrong:
+        k = wrong[0]
+        raise RsadaptError(f"{source}: {len(wrong)} shape mismatches, e.g. {k}: {tuple(sd[k].shape)} "
+                           f"vs model {tuple(own[k].shape)} (wrong width variant?)")
+    model.load_state_dict(sd, strict=True)
+    return model
+
+
+# -- factories ---------------------------------------------------------------------------------------
+_CONFIG_KEYS = {f.name for f in fields(CFNetConfig)}
+
+
+def _build(width: float, disp_range, in_chans: int, kwargs: dict, **preset) -> CFNet:
+    differentiable = kwargs.pop("differentiable_range", False)
+    width = kwargs.pop("width", width)
+    unknown = set(kwargs) - _CONFIG_KEYS
+    if unknown:
+        raise RsadaptError(f"cfnet: unknown argument(s) {', '.join(sorted(unknown))}; known: width, "
+                           f"differentiable_range, {', '.join(sorted(_CONFIG_KEYS))}")
+    config = replace(CFNetConfig().scaled(width), **{**preset, **kwargs})
+    return CFNet(disp_range=disp_range, in_chans=in_chans, config=config, differentiable_range=differentiable)
+
+
+def cfnet(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:
+    """The published CFNet (23.05 M parameters; the authors' checkpoints load strictly)."""
+    return _build(1.0, disp_range, in_chans, kwargs)
+
+
+def cfnet_lite(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:
+    """¼ width, same cascade (14+2 / 10+2 samples): trainable on 2 CPU cores."""
+    return _build(0.25, disp_range, in_chans, kwargs)
+
+
+def cfnet_tiny(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:
+    """⅛ width and 6+2 samples per cascade stage: unit tests."""
+    return _build(0.125, disp_range, in_chans, kwargs, samples4=6, samples2=6)

@@ -1,0 +1,174 @@
+"""CFNet plugin: fidelity to the authors' state_dict, signed ranges, gradients, sizes, bands, and a
+known-shift training run on a real US3D texture."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import rsadapt
+from rsadapt.errors import RsadaptError
+from rsadapt_cfnet import cost
+from rsadapt_cfnet.model import LOSS_WEIGHTS, cfnet_tiny, load_checkpoint_state_dict
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+REFERENCE = SHARED / "reference" / "cfnet_state_dict_shapes.json"
+UNUSED = ("combine1.combine3.", "combine1.redir3.")  # in the authors' model, never called
+RANGE_PARAMS = ("gamma_s3", "beta_s3", "gamma_s2", "beta_s2")
+SIGNED = (-24, 8)
+
+
+def _pair(b=1, c=3, h=64, w=128, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, c, h, w, generator=g), torch.randn(b, c, h, w, generator=g)
+
+
+def test_registered_variants():
+    for name in ("cfnet", "cfnet_lite", "cfnet_tiny"):
+        entry = rsadapt.model_entry(name)
+        assert entry.capabilities.signed_range and entry.capabilities.divisor == 32
+        assert entry.loss_weights == LOSS_WEIGHTS
+    # stage weights (0.5, 1, 2) × in-stage weights (0.5, 0.7, 1)
+    assert LOSS_WEIGHTS == pytest.approx((0.25, 0.35, 0.5, 0.5, 0.7, 1.0, 1.0, 1.4, 2.0))
+
+
+def test_state_dict_matches_authors():
+    if not REFERENCE.exists():
+        pytest.skip(f"reference file absent: {REFERENCE}")
+    reference = json.loads(REFERENCE.read_text())
+    model = rsadapt.create_model("cfnet", disp_range=(0, 256))
+    shapes = {k: list(v.shape) for k, v in model.state_dict().items()}
+    assert shapes == reference
+    assert sum(p.numel() for p in model.parameters()) == 23_051_396
+    # a checkpoint as the authors save it (DataParallel prefix, {"model": ...}) loads strictly
+    ckpt = {"model": {f"module.{k}": torch.full(v.shape, 0.5) for k, v in model.state_dict().items()}}
+    load_checkpoint_state_dict(model, ckpt)
+    assert torch.all(model.dres3.conv1[0][0].weight == 0.5)
+
+
+def test_volumes_match_definition_on_signed_candidates():
+    left, right = torch.randn(1, 8, 3, 20), torch.randn(1, 8, 3, 20)
+    first, count = -5, 8
+    gwc = cost.groupwise_volume(left, right, first, count, groups=2)
+    cat = cost.concat_volume(left, right, first, count)
+    for k in range(count):
+        d = first + k
+        for x in range(20):
+            if 0 <= x - d < 20:
+                want = (left[..., x] * right[..., x - d]).view(1, 2, 4, 3).mean(2)
+                assert torch.allclose(gwc[:, :, k, :, x], want, atol=1e-6)
+                assert torch.equal(cat[:, 8:, k, :, x], right[..., x - d])
+            else:
+                assert not gwc[:, :, k, :, x].any() and not cat[:, :, k, :, x].any()
+    # the per-pixel (cascade) warp agrees with the grid volume for integer samples
+    samples = torch.full((1, 1, 3, 20), -3.0)
+    warped = cost.warp_right(right, samples, bilinear=False)
+    assert torch.equal(warped[:, :, 0], cat[:, 8:, 2])
+
+
+def test_tiny_train_forward_backward_signed():
+    torch.manual_seed(0)
+    model = cfnet_tiny(disp_range=SIGNED).train()
+    left, right = _pair(b=2)
+    out = model(left, right)
+    assert len(out.multiscale) == 9 == len(LOSS_WEIGHTS)
+    assert [p.scale for p in out.multiscale] == [8] * 3 + [4] * 3 + [2] * 3
+    assert len({p.name for p in out.multiscale}) == 9
+    assert out.disparity.shape == (2, 1, 64, 128)
+    lo, hi = model.fused_range
+    assert (lo, hi) == (-32, 32)
+    for p in out.multiscale:
+        assert p.disparity.shape == (2, 1, 64 // p.scale, 128 // p.scale)
+        assert torch.isfinite(p.disparity).all()
+        bound = (lo, hi) if p.scale == 8 else SIGNED  # the cascade clamps to the requested range
+        assert p.disparity.min() >= bound[0] and p.disparity.max() < bound[1]
+    sum(w * p.disparity.abs().mean() for w, p in zip(LOSS_WEIGHTS, out.multiscale)).backward()
+    for name, param in model.named_parameters():
+        structurally_idle = name.startswith(UNUSED) or name in RANGE_PARAMS  # integer samples cut the graph
+        has_grad = param.grad is not None and bool(param.grad.abs().sum() > 0)
+        assert has_grad != structurally_idle, name
+
+
+def test_differentiable_range_trains_s_and_eps():
+    torch.manual_seed(0)
+    model = cfnet_tiny(disp_range=SIGNED, differentiable_range=True).train()
+    out = model(*_pair())
+    sum(p.disparity.mean() for p in out.multiscale).backward()
+    for name in RANGE_PARAMS:
+        grad = getattr(model, name).grad
+        assert grad is not None and torch.isfinite(grad).all() and grad.abs().item() > 0, name
+
+
+def test_eval_fields_and_odd_sizes():
+    model = cfnet_tiny(disp_range=SIGNED).eval()
+    with torch.inference_mode():
+        out = model(*_pair(h=70, w=130))
+    assert out.disparity.shape == (1, 1, 70, 130) and out.multiscale == []
+    assert out.extras["uncertainty"].shape == (1, 1, 70, 130) and (out.extras["uncertainty"] >= 0).all()
+    assert out.disparity.min() >= SIGNED[0] and out.disparity.max() < SIGNED[1]
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(RsadaptError, match="dmin < dmax"):
+        cfnet_tiny(disp_range=(8, 8))
+    with pytest.raises(RsadaptError, match="unknown argument"):
+        cfnet_tiny(disp_range=SIGNED, maxdisp=192)
+    with pytest.raises(RsadaptError, match="in_chans=3"):
+        cfnet_tiny(disp_range=SIGNED)(*_pair(c=1))
+
+
+def test_one_band_from_three_band_weights():
+    torch.manual_seed(0)
+    rgb = cfnet_tiny(disp_range=SIGNED, differentiable_range=True).eval()
+    gray = cfnet_tiny(disp_range=SIGNED, in_chans=1, differentiable_range=True).eval()
+    load_checkpoint_state_dict(gray, rgb.state_dict())
+    first = gray.feature_extraction.firstconv[0][0].weight
+    assert first.shape[1] == 1
+    assert torch.allclose(first, rgb.feature_extraction.firstconv[0][0].weight.sum(1, keepdim=True))
+    g, h = _pair(c=1)
+    with torch.inference_mode():
+        d_gray = gray(g, h).disparity
+        d_rgb = rgb(g.expand(-1, 3, -1, -1), h.expand(-1, 3, -1, -1)).disparity
+    assert d_gray.shape == (1, 1, 64, 128)
+    assert (d_gray - d_rgb).abs().median() < 1e-3
+
+
+def _us3d_strip(height=32, width=136):
+    tiles = sorted((SHARED / "data" / "us3d-jax" / "left").glob("*.tif"))
+    if not tiles:
+        pytest.skip(f"shared US3D tiles absent under {SHARED / 'data' / 'us3d-jax'}")
+    import tifffile
+
+    image = torch.from_numpy(tifffile.imread(tiles[0])[300:300 + height, 300:300 + width].copy()).float()
+    image = image.permute(2, 0, 1) if image.dim() == 3 else image[None]
+    return (image - image.mean()) / image.std()
+
+
+@pytest.mark.slow
+def test_known_negative_shift_is_learned():
+    """Two pairs from one real texture, right shifted by d = −5 and d = −2 (x_right = x_left − d): one
+    network must get both below 1 px, so it has to match rather than output a constant."""
+    strip = _us3d_strip()
+    shifts = (-5, -2)
+    left = torch.stack([strip[:, :, -d:-d + 128] for d in shifts])  # left(x) = strip(x − d) = right(x − d)
+    right = torch.stack([strip[:, :, :128] for _ in shifts])
+    target = torch.tensor(shifts, dtype=torch.float32).view(2, 1, 1, 1)
+    torch.manual_seed(0)
+    model = cfnet_tiny(disp_range=SIGNED)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(60):
+        out = model(left, right)
+        loss = sum(w * F.smooth_l1_loss(p.disparity, target.expand_as(p.disparity))
+                   for w, p in zip(LOSS_WEIGHTS, out.multiscale))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    model.eval()
+    with torch.inference_mode():
+        pred = model(left, right).disparity
+    interior = (pred - target)[:, :, 4:-4, 8:-16].abs()  # right border: matches leave the image
+    epe = interior.mean(dim=(1, 2, 3))
+    assert (epe < 1.0).all(), epe.tolist()

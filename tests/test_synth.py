@@ -178,3 +178,15 @@ def test_comma_lists_draw_only_the_named_presets():
     assert sensors == {"WorldView-3", "GeoEye-1"}
     with pytest.raises(rsadapt.RsadaptError, match="'downtown'"):
         rsadapt.load_dataset("synth:us-suburban,downtown:2")
+
+
+def test_cache_returns_identical_independent_samples():
+    import torch
+
+    import rsadapt
+
+    ds = rsadapt.load_dataset("synth:rural+wv3:2:5?size=48&cache=1")
+    a = ds[1]
+    a["left"] += 1000.0  # a transform writing in place must not corrupt the cache
+    b, fresh = ds[1], rsadapt.load_dataset("synth:rural+wv3:2:5?size=48")[1]
+    assert torch.equal(b["left"], fresh["left"]) and torch.equal(b["disp"], fresh["disp"], )

@@ -21,9 +21,12 @@ class SynthDataset(StereoDataset):
     """Procedural satellite pairs with exact left/right disparity and occlusion masks."""
 
     def __init__(self, region: str, sensor: str | None, count: int, seed: int, *, size: int, spec: str,
-                 realism: Realism, sensor_changes: dict, bands=None, msi: bool = False) -> None:
+                 realism: Realism, sensor_changes: dict, bands=None, msi: bool = False,
+                 cache: bool = False) -> None:
         super().__init__([], kind="synth", spec=spec, nodata=None, bands=bands)
         self.msi = msi
+        # Training revisits every pair each epoch: keep generated pairs (keyed by seed) when asked.
+        self._cache: dict[int, dict] | None = {} if cache else None
         self.region, self.sensor_name, self.seed, self.size = region, sensor, seed, size
         self.realism, self.sensor_changes = realism, sensor_changes
         self.indices = list(range(count))
@@ -57,6 +60,14 @@ class SynthDataset(StereoDataset):
 
     def load_raw(self, index: int) -> dict:
         seed = self.seed + self.indices[index]
+        if self._cache is not None:
+            if seed not in self._cache:
+                self._cache[seed] = self._generate(seed)
+            cached = self._cache[seed]
+            return {k: (v.clone() if isinstance(v, torch.Tensor) else dict(v)) for k, v in cached.items()}
+        return self._generate(seed)
+
+    def _generate(self, seed: int) -> dict:
         pair = generate_pair(self.region, self.sensor_name, self.size, seed, self.realism, msi=self.msi,
                              sensor_changes=self.sensor_changes)
         left, right, bit_depth = pair.left, pair.right, pair.sensor.bit_depth
@@ -126,7 +137,8 @@ def sensor_changes_from(opts) -> dict:
 def open_synth(location: str, opts) -> SynthDataset:
     """Options: ``size`` (default 512), ``noise``, ``blur``, ``gsd``, ``bit_depth`` (sensor overrides),
     ``gain``, ``gamma``, ``season``, ``cars`` (multi-date realism), ``bands`` (indices, or ``msi`` for
-    the 8-band 11-bit product of ``wv3``)."""
+    the 8-band 11-bit product of ``wv3``), ``cache=1`` (keep generated pairs in memory: epochs after
+    the first cost no generation)."""
     region, sensor, count, seed = parse_location(location)
     size = opts.pop_int("size", DEFAULT_SIZE, minimum=32)
     realism = realism_from(opts)
@@ -137,5 +149,6 @@ def open_synth(location: str, opts) -> SynthDataset:
     bands = None if msi else parse_band_selection(bands_opt, opts.spec)
     if msi and sensor is not None and not SENSORS[sensor].msi_bands:
         raise RsadaptError(f"{opts.spec}: sensor {sensor} has no multispectral product (bands=msi needs wv3)")
+    cache = opts.pop_bool("cache", False)
     return SynthDataset(region, sensor, count, seed, size=size, spec=opts.spec, realism=realism,
-                        sensor_changes=changes, bands=bands, msi=msi)
+                        sensor_changes=changes, bands=bands, msi=msi, cache=cache)

@@ -1,0 +1,56 @@
+"""``rsadapt eval --model M --dataset SPEC [...]``: metrics per dataset, JSON / Markdown reports, saved predictions."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def add_model_arguments(p) -> None:
+    """``--model`` and what a bare architecture name needs (shared by eval and predict)."""
+    p.add_argument("--model", required=True, help="zoo tag, local-dir:DIR, DIR, or an architecture name "
+                   "(untrained; needs --disp-range and --normalization)")
+    p.add_argument("--disp-range", nargs=2, type=int, metavar=("DMIN", "DMAX"), help="range of a bare architecture")
+    p.add_argument("--normalization", choices=("image", "none"), help="normalisation of a bare architecture")
+    p.add_argument("--in-chans", type=int, help="bands of a bare architecture (default: the data's)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (default: cpu)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a model on datasets (EPE, D1, bad-x, RMSE)")
+    add_model_arguments(p)
+    p.add_argument("--dataset", action="append", required=True, metavar="SPEC", help="dataset spec (repeatable)")
+    p.add_argument("--json", metavar="OUT", help="write the full result as JSON")
+    p.add_argument("--md", metavar="OUT", help="write a Markdown report")
+    p.add_argument("--save-pred", metavar="DIR", help="write float32 TIFF predictions and PNG panels")
+    p.add_argument("--max-samples", type=int, metavar="N", help="evaluate the first N samples of each dataset")
+    p.add_argument("--tile", type=int, default=None, help="tile size for images too large to run whole")
+    p.add_argument("--overlap", type=int, default=None, help="tile overlap for images too large to run whole")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..evaluate import evaluate, json_ready, markdown_report, open_datasets, resolve_model
+    from ..errors import RsadaptError
+    from ..metrics import format_metrics
+
+    if args.max_samples is not None and args.max_samples < 1:
+        raise RsadaptError(f"--max-samples must be >= 1, got {args.max_samples}")
+    datasets = open_datasets(args.dataset)  # a bad spec fails before the model is built
+    in_chans = args.in_chans or getattr(datasets[0][1], "bands", None)
+    model = resolve_model(args.model, disp_range=args.disp_range, normalization=args.normalization,
+                          in_chans=in_chans, device=args.device)
+    result = evaluate(model, [ds for _, ds in datasets], save_pred=args.save_pred, max_samples=args.max_samples,
+                      device=args.device, tile=args.tile, overlap=args.overlap,
+                      progress=False if args.quiet else None, name=args.model)
+    result["datasets"] = dict(zip([n for n, _ in datasets], result["datasets"].values()))
+    for name, ds in result["datasets"].items():
+        print(f"== {name}  ({ds['n_images']} images, {ds['n_pixels']} px, {ds['seconds_per_image']:.3f} s/img)")
+        print(format_metrics(ds))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(json_ready(result), indent=2) + "\n")
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.md).write_text(markdown_report(result))
+    return 0

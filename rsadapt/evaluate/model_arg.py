@@ -1,0 +1,51 @@
+"""``--model M`` as every verb reads it: a zoo tag, ``local-dir:DIR``, DIR, or a bare architecture name
+(with a range and a normalisation: an untrained adapted model, for smoke runs and tests)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import RsadaptError
+
+
+def resolve_model(spec, *, disp_range=None, normalization: str | None = None, in_chans: int | None = None,
+                  device=None):
+    """The adapted model ``spec`` names, in eval mode on ``device``. An ``nn.Module`` passes through."""
+    import torch
+
+    if isinstance(spec, torch.nn.Module):
+        model = spec
+    else:
+        model = _load(str(spec), disp_range=disp_range, normalization=normalization, in_chans=in_chans)
+    model.eval()
+    if device is not None:
+        model.to(torch.device(device))
+    return model
+
+
+def _load(spec: str, *, disp_range, normalization, in_chans):
+    from ..api import check_disp_range, create_model
+    from ..plugins import get_host
+
+    if spec in get_host().models:  # a bare architecture: build it untrained
+        if disp_range is None or normalization is None:
+            raise RsadaptError(f"--model {spec!r} is an architecture without weights: give --disp-range DMIN DMAX "
+                               f"and --normalization image to evaluate it untrained, or use a zoo tag / model dir")
+        from ..adapter import adapt
+
+        dr = check_disp_range(disp_range, "--disp-range")
+        net = create_model(spec, disp_range=dr, in_chans=in_chans or 3)
+        return adapt(net, disp_range=dr, normalization=normalization)
+    path_text = spec[len("local-dir:"):] if spec.startswith("local-dir:") else spec
+    looks_like_path = spec.startswith("local-dir:") or "/" in spec or Path(spec).exists()
+    if looks_like_path and not Path(path_text).is_dir():
+        raise RsadaptError(f"model directory not found: {path_text}")
+    if not looks_like_path and "." not in spec:
+        raise RsadaptError(f"unknown model {spec!r}: not an architecture, a zoo tag or a model directory "
+                           f"(see `rsadapt models` and `rsadapt zoo list`)")
+    try:
+        from .. import zoo
+    except ModuleNotFoundError as exc:
+        if exc.name == "rsadapt.zoo":
+            raise RsadaptError(f"cannot load {spec!r}: rsadapt.zoo is not available in this installation") from None
+        raise
+    return zoo.load_model(f"local-dir:{path_text}" if looks_like_path else spec, pretrained=True)

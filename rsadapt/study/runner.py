@@ -1,0 +1,142 @@
+"""``run_study``: train what is missing (runs reused by config hash), evaluate every model on every test
+set (results cached per model and test set), write the tables and the scatter plot.
+
+Layout of ``OUT``: ``runs/<config_hash>/`` (one training run each, ``final/`` is the model),
+``evals/<model key>/<test>.json``, ``study.md``, ``study.csv``, ``study_scatter.png``, ``study.json``.
+"""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import RsadaptError
+from .config import StudyConfig, StudyModel, load_study, parse_study
+from .tables import Row, build_table, csv_table, markdown_table, scatter_plot, scatter_points
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_.") or "x"
+
+
+def _domains_of_spec(spec: str, overrides: dict, name: str = "") -> set[tuple[str, str]]:
+    for key in (spec, name):
+        if key and key in overrides:
+            return {(overrides[key]["city"], overrides[key]["sensor"])}
+    from ..api import load_dataset
+
+    dataset = load_dataset(spec)
+    return set(dataset.domains()) if hasattr(dataset, "domains") else set()
+
+
+def study_domains(cfg: StudyConfig) -> dict[tuple[str, str], bool]:
+    """(model name, test name) → True when the train and test sets share a (city, sensor) domain."""
+    test_domains = {t.name: _domains_of_spec(t.spec, cfg.domains, t.name) for t in cfg.test_sets}
+    out = {}
+    for m in cfg.models:
+        if not m.train_set:
+            train = set()
+        elif m.train is None and m.train_set not in cfg.domains and ":" not in m.train_set:
+            train = set()  # a zoo model's free-text training label: no domain to compare
+        else:
+            train = _domains_of_spec(m.train_set, cfg.domains)
+        for t in cfg.test_sets:
+            out[(m.name, t.name)] = bool(train & test_domains[t.name])
+    return out
+
+
+def train_or_reuse(model: StudyModel, cfg: StudyConfig, runs_dir: Path, *, quiet: bool = True,
+                   train_fn: Callable | None = None) -> tuple[str, Path]:
+    """``(config_hash, final model dir)`` of a train-config row, training it only when not yet done."""
+    from ..train import config_hash, resolve_config
+
+    resolved = resolve_config(model.train, list(cfg.train_overrides))
+    digest = config_hash(resolved)
+    run_dir = runs_dir / digest
+    final = run_dir / "final"
+    if (final / "card.json").is_file():
+        return digest, final
+    if train_fn is None:
+        from ..train import run_training as train_fn
+    resume = run_dir.is_dir() and any(run_dir.iterdir())
+    result = train_fn(resolved, run_dir, resume=resume, quiet=quiet)
+    final = Path(result.final_dir) if getattr(result, "final_dir", None) else final
+    if not (final / "card.json").is_file():
+        raise RsadaptError(f"training of {model.name!r} ({run_dir}) ended without a final model")
+    return digest, final
+
+
+def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *, quiet: bool) -> dict[str, dict]:
+    from ..evaluate import evaluate, json_ready, resolve_model
+
+    out, todo = {}, []
+    for t in cfg.test_sets:
+        cache = evals_dir / key / f"{_safe(t.name)}.json"
+        if cache.is_file():
+            cached = json.loads(cache.read_text())
+            if cached.get("spec") == t.spec and cached.get("max_samples") == cfg.max_samples:
+                out[t.name] = cached["result"]
+                continue
+        todo.append(t)
+    if todo:
+        model = resolve_model(model_spec)
+        result = evaluate(model, [t.spec for t in todo], max_samples=cfg.max_samples, progress=not quiet)
+        for t in todo:
+            entry = json_ready(result["datasets"][t.spec])
+            cache = evals_dir / key / f"{_safe(t.name)}.json"
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps({"spec": t.spec, "max_samples": cfg.max_samples, "result": entry}, indent=1))
+            out[t.name] = entry
+    return out
+
+
+def write_outputs(cfg: StudyConfig, results: dict[tuple[str, str], dict], in_domain: dict[tuple[str, str], bool],
+                  out_dir: Path) -> dict[str, Any]:
+    """Tables (Markdown, CSV), scatter plot and a JSON summary from results keyed by (model, test)."""
+    rows = [Row(m.name, m.arch, m.train_set, m.manner, m.label) for m in cfg.models]
+    tests = [t.name for t in cfg.test_sets]
+    table = build_table(rows, tests, results, in_domain, cfg.d1_key)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "study.md").write_text(markdown_table(rows, tests, table, title=cfg.title, d1_key=cfg.d1_key))
+    (out_dir / "study.csv").write_text(csv_table(rows, tests, table))
+    points = scatter_points(rows, tests, table)
+    plot = scatter_plot(points, out_dir / "study_scatter.png", title=cfg.title)
+    summary = {"title": cfg.title, "tests": {t.name: t.spec for t in cfg.test_sets},
+               "models": [{"name": m.name, "arch": m.arch, "train_set": m.train_set, "manner": m.manner,
+                           "model": m.model} for m in cfg.models],
+               "cells": [{"model": r, "test": t, "metric": k, "value": c.value, "in_domain": c.in_domain,
+                          "rank": c.rank} for (r, t, k), c in table.items()],
+               "scatter": points, "files": {"markdown": str(out_dir / "study.md"), "csv": str(out_dir / "study.csv"),
+                                            "scatter": str(plot) if plot else None}}
+    from ..evaluate import json_ready
+
+    (out_dir / "study.json").write_text(json.dumps(json_ready(summary), indent=1) + "\n")
+    return summary
+
+
+def run_study(config, out_dir, *, results: dict[tuple[str, str], dict] | None = None,
+              in_domain: dict[tuple[str, str], bool] | None = None, quiet: bool = True,
+              train_fn: Callable | None = None) -> dict[str, Any]:
+    """Run a study (a config dict, a :class:`StudyConfig` or a JSON path) into ``out_dir``.
+
+    ``results`` (keyed by (model name, test name), each a dict with at least ``epe`` and ``d1``) and
+    ``in_domain`` replace training + evaluation and the domain lookup: tables from precomputed numbers.
+    """
+    cfg = config if isinstance(config, StudyConfig) else (
+        load_study(config) if isinstance(config, (str, Path)) else parse_study(config))
+    out_dir = Path(out_dir)
+    if in_domain is None:
+        in_domain = study_domains(cfg)
+    if results is None:
+        results = {}
+        for m in cfg.models:
+            if m.train is not None:
+                digest, final = train_or_reuse(m, cfg, out_dir / "runs", quiet=quiet, train_fn=train_fn)
+                m.model = f"local-dir:{final}"
+                key = digest
+            else:
+                key = _safe(m.model)
+            for test, entry in _eval_cached(m.model, key, cfg, out_dir / "evals", quiet=quiet).items():
+                results[(m.name, test)] = entry
+    return write_outputs(cfg, results, in_domain, out_dir)

@@ -13,6 +13,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from .utils import make_temp_beside
+
 from .errors import RsadaptError
 from .predict import (DEFAULT_OVERLAP, DEFAULT_TILE, OUTPUT_NODATA, TiledPredictor, _row_bands, data_mask)
 
@@ -87,7 +89,7 @@ def _write_tiled_tiff(path: Path, tiles: Iterator[np.ndarray], height: int, widt
     from .io.tiff import georef_extratags
 
     georef = {k: v for k, v in (georef or {}).items() if k != "GDAL_NODATA"}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = make_temp_beside(path)
     os.close(fd)
     try:
         tifffile.imwrite(tmp, tiles, shape=(height, width), dtype=np.float32, tile=(_WRITE_TILE, _WRITE_TILE),

@@ -190,7 +190,9 @@ def save_pretrained(model, directory: str | Path, *, tag: str | None = None, tra
     # clone: safetensors refuses tensors sharing storage; cast floats only (BN counters stay int64).
     state = {k: (v.detach().to(storage) if v.is_floating_point() else v.detach()).contiguous().clone().cpu()
              for k, v in model.network.state_dict().items()}
-    blob = save(state, metadata={"format": "pt", "arch": card.arch})
+    # One metadata key only: safetensors orders several keys arbitrarily, which would change the sha256
+    # of identical weights between saves (the arch is in the card).
+    blob = save(state, metadata={"format": "pt"})
     import hashlib
 
     card.weights = Weights(file=WEIGHTS_FILE, sha256=hashlib.sha256(blob).hexdigest(), size=len(blob), dtype=dtype)

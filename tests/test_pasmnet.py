@@ -1,0 +1,232 @@
+"""PASMNet plugin: reference layout, signed attention bands, outputs, sizes, bands, known shift."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import rsadapt
+from rsadapt.errors import RsadaptError
+from rsadapt_pasmnet import LOSS_WEIGHTS
+from rsadapt_pasmnet.attention import band_mask, close_invalid, fill_invalid, stage_band
+from rsadapt_pasmnet.model import (PASMNet, adapt_input_conv, load_state_dict_adapting, pasmnet,
+                                   pasmnet_tiny)
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+REFERENCE = SHARED / "reference" / "pasmnet_state_dict_shapes.json"
+US3D_LEFT = SHARED / "data" / "us3d-jax" / "left"
+RANGE = (-12, 8)
+
+
+def _pair(h=64, w=128, c=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(2, c, h, w, generator=g), torch.randn(2, c, h, w, generator=g)
+
+
+def test_state_dict_matches_authors_layout():
+    if not REFERENCE.exists():
+        pytest.skip(f"reference layout not available: {REFERENCE}")
+    reference = json.loads(REFERENCE.read_text())
+    sd = pasmnet().state_dict()
+    assert list(sd) == list(reference)
+    assert {k: list(v.shape) for k, v in sd.items()} == reference
+    assert sum(math.prod(s) for k, s in reference.items() if "running" not in k and "num_batches" not in k) \
+        == sum(p.numel() for p in pasmnet().parameters()) == 7_818_432
+    assert all(v.is_contiguous() for v in sd.values())  # safetensors-ready despite channels-last storage
+
+
+def test_registry_lists_variants_with_loss_weights():
+    names = rsadapt.list_models("pasmnet*")
+    assert names == ["pasmnet", "pasmnet_lite", "pasmnet_tiny"]
+    entry = rsadapt.model_entry("pasmnet_tiny")
+    assert entry.capabilities.signed_range and entry.capabilities.divisor == 16
+    assert entry.loss_weights == LOSS_WEIGHTS
+    model = rsadapt.create_model("pasmnet_tiny", disp_range=RANGE, in_chans=1)
+    assert model.disp_range == RANGE and model.in_chans == 1
+
+
+@pytest.mark.parametrize("bad", [(8, 8), (10, -2), (0.5, 4), "wide"])
+def test_bad_ranges_and_inputs_raise(bad):
+    with pytest.raises(RsadaptError, match="disp_range"):
+        pasmnet_tiny(disp_range=bad)
+    with pytest.raises(RsadaptError, match="in_chans"):
+        pasmnet_tiny(in_chans=0)
+    with pytest.raises(RsadaptError, match="3×H×W"):
+        pasmnet_tiny().eval()(torch.zeros(1, 1, 32, 32), torch.zeros(1, 1, 32, 32))
+
+
+def test_stage_band_definition():
+    # [floor(dmin/s), ceil((dmax-1)/s) + 1): exact at s=1, rounded outward elsewhere
+    assert stage_band((-12, 8), 1) == (-12, 8)
+    assert stage_band((-12, 8), 4) == (-3, 3)
+    assert stage_band((-12, 8), 16) == (-1, 2)
+    assert stage_band((0, 192), 4) == (0, 49)
+    assert stage_band(None, 4) is None
+    mask = band_mask(10, (-3, 3), torch.device("cpu"))
+    x, xr = torch.meshgrid(torch.arange(10), torch.arange(10), indexing="ij")
+    d = x - xr
+    assert torch.equal(mask[0, 0, 0], (d >= -3) & (d < 3))
+    assert torch.equal(mask[1, 0, 0], mask[0, 0, 0].t())
+
+
+def test_train_forward_backward_outputs_and_bands():
+    torch.manual_seed(0)
+    model = pasmnet_tiny(disp_range=RANGE).train()
+    left, right = _pair()
+    out = model(left, right)
+    assert out.disparity.shape == (2, 1, 64, 128)
+    assert [(p.scale, p.name, tuple(p.disparity.shape)) for p in out.multiscale] == [
+        (16, "stage1", (2, 1, 4, 8)), (8, "stage2", (2, 1, 8, 16)), (4, "stage3", (2, 1, 16, 32)),
+        (1, "final", (2, 1, 64, 128))]
+    assert len(out.multiscale) == len(LOSS_WEIGHTS)
+    assert set(out.extras) == {"att", "att_cycle", "valid_mask", "confidence", "padded_size", "bands"}
+    assert out.extras["padded_size"] == (64, 128)
+    for i, s in enumerate((16, 8, 4)):
+        h, w = 64 // s, 128 // s
+        att_lr, att_rl = out.extras["att"][i]
+        cyc_l, cyc_r = out.extras["att_cycle"][i]
+        val_l, val_r = out.extras["valid_mask"][i]
+        for t in (att_lr, att_rl, cyc_l, cyc_r):
+            assert t.shape == (2, h, w, w) and torch.isfinite(t).all()
+        for v in (val_l, val_r):
+            assert v.shape == (2, 1, h, w) and set(v.unique().tolist()) <= {0.0, 1.0} and not v.requires_grad
+        lo, hi = stage_band(RANGE, s)
+        assert out.extras["bands"][i] == (lo, hi)
+        x = torch.arange(w)
+        d = x.view(-1, 1) - x.view(1, -1)                      # d[x, x'] = x − x'
+        outside = (d < lo) | (d >= hi)
+        assert (att_lr[..., outside] == 0).all()                # left rows: x − x' ∉ [lo, hi) → 0
+        assert (att_rl[..., outside.t()] == 0).all()            # right rows x', left cols x
+        rows_lr = (~outside).any(-1)                            # rows whose band meets the image
+        rows_rl = (~outside.t()).any(-1)
+        assert rows_lr.sum() > w // 2 and rows_rl.sum() > w // 2
+        assert torch.allclose(att_lr.sum(-1)[..., rows_lr], torch.ones(()), atol=1e-5)
+        assert torch.allclose(att_rl.sum(-1)[..., rows_rl], torch.ones(()), atol=1e-5)
+        assert torch.allclose(cyc_l, att_lr @ att_rl)
+        # stage disparities are in full-resolution px, inside the band scaled back
+        disp = out.multiscale[i].disparity
+        assert disp.min() >= lo * s - 1e-4 and disp.max() <= (hi - 1) * s + 1e-4
+    assert torch.isfinite(out.disparity).all()
+    loss = sum(wt * p.disparity.abs().mean() for wt, p in zip(LOSS_WEIGHTS, out.multiscale))
+    loss = loss + sum(a.mean() + b.mean() for a, b in out.extras["att_cycle"])
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, missing
+    zero = [n for n, p in model.named_parameters() if p.grad.abs().sum() == 0]
+    assert not zero, zero
+
+
+def test_eval_fields_odd_size_and_unlimited_range():
+    model = pasmnet_tiny(disp_range=RANGE).eval()
+    left, right = _pair(70, 130)
+    with torch.inference_mode():
+        out = model(left, right)
+        assert out.disparity.shape == (2, 1, 70, 130) and torch.isfinite(out.disparity).all()
+        assert out.multiscale == [] and out.extras["confidence"].shape == (2, 1, 70, 130)
+        assert out.disparity.min() >= RANGE[0] - 1e-3 and out.disparity.max() <= RANGE[1] + 1e-3
+        free = pasmnet_tiny(disp_range=None).eval()
+        assert free(left, right).disparity.shape == (2, 1, 70, 130)
+    model.train()
+    out = model(left, right)
+    assert out.extras["padded_size"] == (80, 144)
+    assert [tuple(p.disparity.shape[-2:]) for p in out.multiscale] == [(5, 9), (9, 17), (18, 33), (70, 130)]
+
+
+def test_one_band_model_from_three_band_weights():
+    torch.manual_seed(1)
+    rgb = pasmnet_tiny(disp_range=RANGE).eval()
+    for m in rgb.modules():  # non-trivial BN statistics so the comparison means something
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    gray = pasmnet_tiny(disp_range=RANGE, in_chans=1).eval()
+    load_state_dict_adapting(gray, {"module." + k: v for k, v in rgb.state_dict().items()})
+    left, right = _pair(64, 64, c=1, seed=3)
+    with torch.inference_mode():
+        a = rgb(left.expand(-1, 3, -1, -1), right.expand(-1, 3, -1, -1)).disparity
+        b = gray(left, right).disparity
+    assert torch.allclose(a, b, atol=1e-4)
+    w = torch.randn(4, 3, 3, 3)
+    assert adapt_input_conv(w, 8).shape == (4, 8, 3, 3)
+    assert torch.allclose(adapt_input_conv(w, 6).sum(1), w.sum(1), atol=1e-5)  # equal bands: same response
+    with pytest.raises(RsadaptError, match="pasmnet"):
+        load_state_dict_adapting(gray, {"foo": w})
+
+
+def test_fill_invalid_matches_row_sweeps():
+    disp = torch.tensor([[[[1., 2., 3., 4., 5., 6.], [1., 2., 3., 4., 5., 6.], [7., 7., 7., 7., 7., 7.]]]])
+    valid = torch.tensor([[[[0., 1., 0., 0., 1., 0.], [0., 0., 0., 0., 0., 1.], [0., 0., 0., 0., 0., 0.]]]])
+    expected = torch.tensor([[[[2., 2., 2., 2., 5., 5.], [6., 6., 6., 6., 6., 6.], [0., 0., 0., 0., 0., 0.]]]])
+    assert torch.equal(fill_invalid(disp, valid), expected)
+
+
+def _naive_closing(mask: torch.Tensor, radius: int = 3) -> torch.Tensor:
+    """Reference closing by definition: dilation (outside = not set), erosion (outside = set)."""
+    h, w = mask.shape
+    offsets = [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)
+               if dy * dy + dx * dx <= radius * radius]
+    inside = lambda y, x: 0 <= y < h and 0 <= x < w  # noqa: E731
+    dilated = torch.tensor([[any(inside(y + dy, x + dx) and bool(mask[y + dy, x + dx]) for dy, dx in offsets)
+                             for x in range(w)] for y in range(h)])
+    return torch.tensor([[all(not inside(y + dy, x + dx) or bool(dilated[y + dy, x + dx]) for dy, dx in offsets)
+                          for x in range(w)] for y in range(h)])
+
+
+def test_close_invalid_matches_definition():
+    g = torch.Generator().manual_seed(5)
+    invalid = (torch.rand(1, 1, 14, 17, generator=g) > 0.8).float()
+    invalid[0, 0, 3:9, 0:4] = 1                                  # a block on the border stays invalid
+    closed = close_invalid(invalid)
+    assert torch.equal(closed[0, 0] > 0.5, _naive_closing(invalid[0, 0] > 0.5))
+    assert closed.sum() > invalid.sum() and closed[0, 0, 3:9, 0:4].all()
+
+
+def _texture(h, w, margin):
+    files = sorted(US3D_LEFT.glob("*.tif")) if US3D_LEFT.exists() else []
+    if not files:
+        pytest.skip(f"shared US3D data not available: {US3D_LEFT}")
+    import tifffile
+
+    img = torch.from_numpy(tifffile.imread(files[0])[300:300 + h, 400:400 + w + margin].copy()).float()
+    img = img.permute(2, 0, 1).unsqueeze(0)
+    return (img - img.mean()) / img.std()
+
+
+@pytest.mark.slow
+def test_known_negative_shift_is_learned():
+    """right(x') = left(x' − d) with d = −4 (x_right = x_left − d): supervised training of the tiny
+    model on one real pair must reach < 1 px EPE, both from the attention (stage 3) and refined."""
+    torch.manual_seed(0)
+    d, h, w = -4, 64, 128
+    tile = _texture(h, w, 8)
+    left = tile[..., 8:8 + w]
+    right = tile[..., 8 + d:8 + d + w]                          # right[x'] = tile[8 + x' + d]
+    model = pasmnet_tiny(disp_range=(-12, 12))
+    steps = 250
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps, pct_start=0.1)
+    interior = torch.zeros(1, 1, h, w, dtype=torch.bool)
+    interior[..., 8:-8, 8:-8] = True
+    model.train()
+    for _ in range(steps):
+        out = model(left, right)
+        loss = 0.0
+        for weight, pred in zip(LOSS_WEIGHTS, out.multiscale):
+            mask = F.interpolate(interior.float(), size=pred.disparity.shape[-2:], mode="nearest") > 0
+            loss = loss + weight * F.smooth_l1_loss(pred.disparity[mask], torch.full_like(pred.disparity[mask], d))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+    model.eval()
+    with torch.inference_mode():
+        final = model(left, right).disparity
+        stage3 = model.train()(left, right).multiscale[2].disparity
+    quarter = F.interpolate(interior.float(), size=stage3.shape[-2:], mode="nearest") > 0
+    epe_final = (final[interior] - d).abs().mean().item()
+    epe_attention = (stage3[quarter] - d).abs().mean().item()
+    assert epe_final < 1.0 and epe_attention < 1.0, (epe_final, epe_attention)

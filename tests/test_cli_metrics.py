@@ -106,3 +106,22 @@ def test_python_m_rsadapt_exit_code(pair, tmp_path):
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"rsadapt: error: file not found: {missing}"]
+
+
+def test_undeclared_sentinel_nodata_is_warned_about(tmp_path, capsys):
+    import numpy as np
+
+    from rsadapt.cli.main import main
+    from rsadapt.io import write_disparity_tiff
+
+    gt = np.array([[1.0, -999.0], [0.0, -2.0]], np.float32)
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "gt.tif", gt)  # no GDAL_NODATA tag, as in the US3D release
+    write_disparity_tiff(tmp_path / "pred.tif", np.zeros_like(gt))
+    assert main(["metrics", "--pred", str(tmp_path / "pred.tif"), "--gt", str(tmp_path / "gt.tif")]) == 0
+    err = capsys.readouterr().err
+    assert "1 pixels equal to -999" in err and "--nodata -999" in err
+    assert main(["metrics", "--pred", str(tmp_path / "pred.tif"), "--gt", str(tmp_path / "gt.tif"),
+                 "--nodata", "-999"]) == 0
+    assert "warning" not in capsys.readouterr().err

@@ -143,3 +143,19 @@ def test_tiny_end_to_end_study_trains_evaluates_and_reuses_runs(tmp_path, capsys
 
     summary2 = run_study(path, out, train_fn=no_training)
     assert [c["value"] for c in summary2["cells"]] == [c["value"] for c in summary["cells"]]
+
+
+def test_zoo_model_rows_take_their_training_domain_from_the_card(tmp_path):
+    import rsadapt
+    from rsadapt.card import Training
+
+    model = rsadapt.adapt(rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16)), disp_range=(-16, 16),
+                          normalization="image")
+    rsadapt.save_pretrained(model, tmp_path / "m", training=Training(data=["synth:us-suburban+wv3:4:0?size=48"],
+                                                                     manner="supervised"))
+    cfg = parse_study({"models": [{"model": f"local-dir:{tmp_path / 'm'}", "name": "zoo-row"}],
+                       "test_sets": ["synth:us-suburban+wv3:2:99?size=48", "synth:rural+wv3:2:99?size=48"]})
+    assert cfg.models[0].manner == "supervised"
+    marks = study_domains(cfg)
+    names = [t.name for t in cfg.test_sets]
+    assert marks[("zoo-row", names[0])] is True and marks[("zoo-row", names[1])] is False

@@ -39,6 +39,24 @@ def _json_safe(value):
     return value
 
 
+# Sentinels the common satellite and stereo releases use for missing ground truth.
+_COMMON_SENTINELS = (-999.0, -9999.0, -32768.0)
+
+
+def _warn_undeclared_nodata(path, gt) -> None:
+    """The shared US3D truth carries no GDAL_NODATA tag: scoring its −999 pixels as disparities gives a
+    meaningless EPE, so say so (0 is a valid disparity and is never assumed to be nodata)."""
+    import sys
+
+    import numpy as np
+
+    for value in _COMMON_SENTINELS:
+        count = int(np.count_nonzero(gt == value))
+        if count:
+            print(f"rsadapt: warning: {path} has {count} pixels equal to {value:g} and no declared nodata; "
+                  f"pass --nodata {value:g} if they are missing data", file=sys.stderr)
+
+
 def run(args) -> int:
     from ..io import read_disparity
     from ..metrics import compute_metrics, format_metrics
@@ -54,6 +72,8 @@ def run(args) -> int:
     if pred.shape != gt.shape:
         raise RsadaptError(f"size mismatch: --pred {args.pred} is {pred.shape[0]}x{pred.shape[1]}, "
                            f"--gt {args.gt} is {gt.shape[0]}x{gt.shape[1]}")
+    if nodata is None:
+        _warn_undeclared_nodata(args.gt, gt)
     metrics = compute_metrics(pred, gt, disp_range=disp_range)  # gt nodata already NaN
     if args.json:
         doc = {"pred": str(args.pred), "gt": str(args.gt), "nodata": _json_safe(nodata),

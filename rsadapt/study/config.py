@@ -70,6 +70,18 @@ def _unknown(d: dict, allowed, where: str) -> None:
             raise RsadaptError(f"{where}: unknown key {key!r} (allowed: {', '.join(allowed)})")
 
 
+def _card_training(spec: str) -> tuple[str, str]:
+    """Training set and manner of a zoo model from its card, so its in-domain cells are marked too."""
+    from .. import zoo
+    from ..card import ModelCard
+
+    try:
+        card = ModelCard.load(zoo.resolve(spec) / "card.json")
+    except Exception:  # noqa: BLE001 - not resolvable now: the row simply has no domain
+        return "", ""
+    return (card.training.data[0] if card.training.data else ""), card.training.manner
+
+
 def _label(spec: str) -> str:
     """A short column/row label for a spec: ``kind:basename`` plus its options."""
     head, _, query = spec.partition("?")
@@ -136,8 +148,10 @@ def parse_study(data: Any, where: str = "study") -> StudyConfig:
             spec = entry["model"]
             if not isinstance(spec, str) or not spec:
                 raise RsadaptError(f"{w}.model must be a zoo tag or a model directory")
+            card_set, card_manner = _card_training(spec)
             models.append(StudyModel(name=entry.get("name") or spec, arch=entry.get("arch", spec.split(".")[0]),
-                                     train_set=entry.get("train_set", ""), manner=entry.get("manner", ""),
+                                     train_set=entry.get("train_set", card_set),
+                                     manner=entry.get("manner", card_manner),
                                      model=spec, label=entry.get("name") or spec))
     names = [m.name for m in models]
     dup = next((n for n in names if names.count(n) > 1), None)

@@ -147,3 +147,15 @@ def test_learns_a_known_negative_shift_on_real_texture(us3d_dir):
     for i, d in enumerate(shifts):
         assert interior[i].mean() < 1.0, (d, interior[i].mean().item())
     assert pred[0, ..., 8:-8, 16:-16].median() < 0  # the negative pair really is predicted negative
+
+
+def test_trains_at_batch_one_on_a_small_crop_with_a_narrow_range():
+    # the coarsest hourglass level would otherwise hold one value per channel: batch norm refuses it
+    import torch
+
+    import rsadapt
+
+    model = rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16)).train()
+    out = model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64))
+    out.disparity.mean().backward()
+    assert out.disparity.shape == (1, 1, 64, 64) and torch.isfinite(out.disparity).all()

@@ -87,9 +87,13 @@ def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, kmin: int, kmax:
     return volume
 
 
-def _pad_to_multiple_3d(x: torch.Tensor, multiple: int, minimum: int = 0) -> torch.Tensor:
+def _pad_to_multiple_3d(x: torch.Tensor, multiple: int) -> torch.Tensor:
     d, h, w = x.shape[-3:]
-    pd, ph, pw = (max((-n) % multiple, minimum - n) for n in (d, h, w))
+    pd, ph, pw = (-d) % multiple, (-h) % multiple, (-w) % multiple
+    if x.shape[0] * ((d + pd) // multiple) * ((h + ph) // multiple) * ((w + pw) // multiple) == 1:
+        # the innermost level would hold one value per channel, which batch norm cannot train on
+        # (batch 1, small crop, narrow range): give the disparity axis one more block
+        pd += multiple
     return F.pad(x, (0, pw, 0, ph, 0, pd)) if pd or ph or pw else x
 
 
@@ -111,9 +115,7 @@ class Hourglass3d(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, h, w = x.shape[-3:]
-        # at least 8 per axis: the innermost level then keeps 2×2×2 values, so batch norm in train mode
-        # never sees a single value per channel (small crops, narrow ranges, batch 1)
-        x1 = self.conv2(self.conv1(_pad_to_multiple_3d(x, 4, minimum=8)))
+        x1 = self.conv2(self.conv1(_pad_to_multiple_3d(x, 4)))
         x2 = self.conv4(self.conv3(x1))
         x3 = self.conv6(self.conv5(x2))
         x4 = self.up1(x3) + x2

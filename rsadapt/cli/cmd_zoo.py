@@ -13,6 +13,15 @@ def register(sub) -> None:
     info.add_argument("tag", help="arch.tag, local-dir:DIR or a directory")
     ver = zsub.add_parser("verify", help="check the sha256 of every (or the named) zoo model")
     ver.add_argument("tags", nargs="*", help="tags to verify (default: all)")
+    pub = zsub.add_parser("publish", help="store a trained model (RUN/final) in a zoo folder with measured metrics")
+    pub.add_argument("source", help="trained model directory (e.g. RUN_DIR/final)")
+    pub.add_argument("--tag", required=True, help="tag: the model becomes ARCH.TAG")
+    pub.add_argument("--zoo", default=None, help="zoo folder (default: the installation's zoo/)")
+    pub.add_argument("--dataset", action="append", default=[], help="dataset spec to evaluate (repeatable)")
+    pub.add_argument("--dtype", default="float16", choices=("float32", "float16", "bfloat16"))
+    pub.add_argument("--manner", default=None, help="override training.manner (e.g. pretrain)")
+    pub.add_argument("--recipe", default=None, help="recipe file recorded in the card")
+    pub.add_argument("--max-samples", type=int, default=None)
     p.set_defaults(func=run, _zoo_parser=p)
 
 
@@ -62,6 +71,13 @@ def run(args) -> int:
         if failures:
             raise RsadaptError(f"zoo verify: {failures} of {len(tags)} models failed")
         print(f"{len(tags)} model(s) verified")
+        return 0
+    if args.zoo_cmd == "publish":
+        from ..zoo_publish import publish
+
+        target = publish(args.source, args.zoo or zoo.builtin_zoo_dir(), tag=args.tag, datasets=args.dataset,
+                         dtype=args.dtype, manner=args.manner, recipe=args.recipe, max_samples=args.max_samples)
+        print(target)
         return 0
     args._zoo_parser.print_help()
     return 2

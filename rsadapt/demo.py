@@ -1,8 +1,8 @@
 """``rsadapt demo``: the main job on a fresh machine, nothing downloaded.
 
-1. generate a small synthetic target domain unlike the zoo model's pretraining presets (another
-   sensor — GeoEye-like GSD, MTF, noise and 11-bit radiometry — and multi-date changes between the
-   views: gain/gamma, seasonal vegetation);
+1. generate a small synthetic target domain unlike the zoo model's pretraining presets: a sensor with a
+   finer ground sampling distance (0.18 m instead of 0.31–0.5 m, so disparities are larger), a softer
+   MTF and more noise, and multi-date changes between the views (gain/gamma, seasonal vegetation);
 2. load a zoo model and evaluate it on held-out target pairs;
 3. fine-tune it **unsupervised** (no ground truth read) with the left-right consistency early stop;
 4. evaluate the lowest-CE model again and write ``report.md`` with the before/after table, the CE and
@@ -20,10 +20,10 @@ from typing import Any
 
 from .errors import RsadaptError
 
-DEFAULT_MODEL = "hmsmnet_lite.synth"
-# Pretraining used WorldView-3 / SuperView-like sensors with consistent radiometry between views.
-TARGET_PRESET = "us-suburban,industrial+geoeye"
-TARGET_OPTIONS = "bands=4,2,1&gain=0.15&gamma=0.12&season=1"
+DEFAULT_MODEL = "pasmnet_lite.synth"
+# Pretraining used WorldView-3 / SuperView-like sensors (GSD 0.31–0.5 m) with consistent radiometry.
+TARGET_PRESET = "rural,us-suburban+wv3"
+TARGET_OPTIONS = "gsd=0.18&blur=1.2&noise=0.03&gain=0.2&gamma=0.15&season=1"
 
 
 @dataclass(frozen=True)
@@ -39,8 +39,8 @@ class DemoPlan:
     lr: float
 
 
-FULL = DemoPlan(size=192, n_train=24, n_val=4, n_test=6, crop=128, batch_size=2, epochs=6, steps_per_epoch=12, lr=1e-4)
-QUICK = DemoPlan(size=128, n_train=8, n_val=2, n_test=3, crop=96, batch_size=2, epochs=3, steps_per_epoch=4, lr=1e-4)
+FULL = DemoPlan(size=160, n_train=16, n_val=4, n_test=6, crop=128, batch_size=2, epochs=8, steps_per_epoch=8, lr=2e-4)
+QUICK = DemoPlan(size=128, n_train=8, n_val=3, n_test=3, crop=96, batch_size=2, epochs=3, steps_per_epoch=5, lr=2e-4)
 
 
 def target_spec(count: int, seed: int, size: int, *, gt: bool = True) -> str:
@@ -136,8 +136,9 @@ def _report(model, plan, disp_range, before, after, result, out: Path, seconds: 
     lines = [
         "# rsadapt demo: unsupervised adaptation to a new satellite domain", "",
         f"Model **{model}** (range [{disp_range[0]}, {disp_range[1]}) px), pretrained on synthetic "
-        "WorldView-3 / SuperView-like pairs, adapted without ground truth to a synthetic GeoEye-like "
-        "sensor with multi-date radiometric and seasonal changes between the views.", "",
+        "WorldView-3 / SuperView-like pairs (GSD 0.31–0.5 m), adapted without ground truth to a synthetic "
+        "sensor with a 0.18 m GSD (larger disparities), a softer MTF, more noise and multi-date radiometric "
+        "and seasonal changes between the views.", "",
         f"- target (unlabelled training): `{train_spec}`",
         f"- held-out evaluation: `{test_spec}`",
         f"- stop: **{result.stop_reason}** after epoch {result.stop_epoch}; kept the lowest-CE model "

@@ -25,7 +25,9 @@ def family_of(name: str) -> str:
     return name
 
 
-FAMILIES = sorted({family_of(n) for n in rsadapt.list_models()})
+# families of the plugins loaded through entry points (tests may register helper networks directly)
+_PLUGINS = {p.name for p in rsadapt.list_plugins() if p.status == "loaded"}
+FAMILIES = sorted({family_of(n) for n in rsadapt.list_models() if rsadapt.model_entry(n).plugin in _PLUGINS})
 
 
 def tiny_or_skip(family: str) -> str:

@@ -34,7 +34,7 @@ RATIO_KEYS = tuple(k for k in METRIC_KEYS if k != "n_pixels")
 FRACTION_KEYS = ("d1", "d1_abs3", *BAD_KEYS, "pred_valid_frac")
 
 # Additive sums every metric is derived from.
-_SUM_KEYS = ("n", "n_pred_finite", "sum_err", "sum_sq_err", "n_d1", "n_d1_abs3", *(f"n_{k}" for k in BAD_KEYS))
+SUM_KEYS = ("n", "n_pred_finite", "sum_err", "sum_sq_err", "n_d1", "n_d1_abs3", *(f"n_{k}" for k in BAD_KEYS))
 
 
 def _as_numpy(x: Any, what: str) -> np.ndarray:
@@ -147,7 +147,7 @@ class MetricAccumulator:
     def __init__(self, *, nodata=None, disp_range=None):
         self.nodata = nodata
         self.disp_range = _check_range(disp_range)
-        self._totals = dict.fromkeys(_SUM_KEYS, 0.0)
+        self._totals = dict.fromkeys(SUM_KEYS, 0.0)
         self._per_image: list[dict[str, Any]] = []
 
     def __len__(self) -> int:
@@ -157,7 +157,7 @@ class MetricAccumulator:
         """Add one image; returns its metrics. ``...`` means: use the accumulator's default."""
         sums = metric_sums(pred, gt, nodata=self.nodata if nodata is ... else nodata, valid=valid,
                            disp_range=self.disp_range if disp_range is ... else disp_range)
-        for key in _SUM_KEYS:
+        for key in SUM_KEYS:
             self._totals[key] += sums[key]
         metrics = finalize(sums)
         image_id = str(len(self._per_image)) if image_id is None else image_id
@@ -181,7 +181,7 @@ class MetricAccumulator:
 
     def merge(self, other: "MetricAccumulator") -> "MetricAccumulator":
         """Add another accumulator's images (e.g. from another worker)."""
-        for key in _SUM_KEYS:
+        for key in SUM_KEYS:
             self._totals[key] += other._totals[key]
         self._per_image.extend(dict(r) for r in other._per_image)
         return self

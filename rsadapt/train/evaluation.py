@@ -28,7 +28,7 @@ def evaluate(model: torch.nn.Module, dataset, *, loss_fn: Callable | None, ctx: 
     """Metrics of ``model`` (eval mode) on ``dataset``: ``ce``, ``val_loss``, ``epe``, ``d1``,
     ``d1_abs3``, ``bad3`` — each present only when it could be computed."""
     # the additive sums behind every metric (rsadapt.metrics), so ranks can simply add theirs
-    from ..metrics import _SUM_KEYS, finalize, metric_sums
+    from ..metrics import SUM_KEYS, finalize, metric_sums
 
     n = len(dataset) if max_samples is None else min(len(dataset), int(max_samples))
     shard = Subset(dataset, range(ctx.rank, n, ctx.world_size))
@@ -75,8 +75,8 @@ def evaluate(model: torch.nn.Module, dataset, *, loss_fn: Callable | None, ctx: 
         out["val_loss"] = reduced[2] / reduced[3]
     if reduced[4]:
         # ranks without ground truth (or an empty shard) contribute zeros to the additive sums
-        vals = ctx.all_sum([pixel_sums.get(k, 0.0) for k in _SUM_KEYS])
-        metrics = finalize(dict(zip(_SUM_KEYS, vals)))
+        vals = ctx.all_sum([pixel_sums.get(k, 0.0) for k in SUM_KEYS])
+        metrics = finalize(dict(zip(SUM_KEYS, vals)))
         for k in ("epe", "d1", "d1_abs3", "bad1", "bad3"):
             out[k] = metrics[k]
     return out

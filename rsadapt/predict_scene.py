@@ -197,7 +197,8 @@ def batch_pairs(spec: str) -> list[tuple[Path, Path]]:
         dataset = load_dataset(spec)
         records = getattr(dataset, "records", None)
         if not records or not all(hasattr(r, "left") for r in records):
-            raise RsadaptError(f"batch spec {spec!r}: dataset has no image files to predict")
+            raise RsadaptError(f"batch spec {spec!r}: predict works on image files; this dataset has none "
+                               f"(generated data? write it first with `rsadapt synth --out DIR`)")
         pairs = [(Path(r.left), Path(r.right)) for r in records]
     else:
         raise RsadaptError(f"batch spec {spec!r} is neither a folder, a list file nor a dataset spec")

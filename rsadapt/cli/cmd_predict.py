@@ -16,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("--out", help="output float32 GeoTIFF (nodata -999)")
     p.add_argument("--right-out", metavar="DR.tif", help="also write the right-view disparity")
     p.add_argument("--batch", metavar="SPEC", help="folder with left/ right/, a list file of 'LEFT RIGHT' lines, "
-                   "or a dataset spec")
+                   "or a spec of a file-backed dataset (us3d:, folder:, list:, ...)")
     p.add_argument("--out-dir", metavar="DIR", help="output folder of --batch")
     p.add_argument("--right-view", action="store_true", help="with --batch: also write <stem>_disp_right.tif")
     p.add_argument("--tile", type=int, default=DEFAULT_TILE, help=f"tile size in px (default {DEFAULT_TILE})")

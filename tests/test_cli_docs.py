@@ -167,6 +167,7 @@ def test_zoo_table_reads_every_card_metric_and_refuses_tampered_weights(tmp_path
     (tmp_path / "junk.broken").mkdir()
     (tmp_path / "junk.broken" / "card.json").write_text('{"arch": "hmsmnet_tiny", "disp_range": [5, 1]}')
     monkeypatch.setenv("RSADAPT_ZOO_PATH", str(tmp_path))
+    monkeypatch.setattr("rsadapt.zoo.builtin_zoo_dir", lambda: tmp_path / "no-builtin-zoo")  # only these cards
 
     text = make.render()
     # tags are sorted: bad, good, broken

@@ -41,12 +41,18 @@ def worker(args) -> None:
     import rsadapt
 
     torch.set_num_threads(args.threads)
-    entry = rsadapt.model_entry(args.worker)
-    disp_range = bench_range(entry.capabilities, args.disp_range)
     torch.manual_seed(0)
-    model = rsadapt.create_model(args.worker, disp_range=disp_range, in_chans=args.in_chans).eval()
+    if "." in args.worker:  # a zoo model: the adapted network with its weights, fed raw 8-bit values
+        model = rsadapt.create_model(args.worker, pretrained=True).eval()
+        disp_range = tuple(model.disp_range)
+        in_chans = model.in_chans
+        left = torch.rand(1, in_chans, args.size, args.size) * 255
+    else:
+        entry = rsadapt.model_entry(args.worker)
+        disp_range = bench_range(entry.capabilities, args.disp_range)
+        model = rsadapt.create_model(args.worker, disp_range=disp_range, in_chans=args.in_chans).eval()
+        left = torch.randn(1, args.in_chans, args.size, args.size)
     params = sum(p.numel() for p in model.parameters())
-    left = torch.randn(1, args.in_chans, args.size, args.size)
     right = torch.roll(left, shifts=-4, dims=3)
     rss_before = proc_status_kib("VmRSS")
     times = []
@@ -76,6 +82,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="256² only, one warm-up and one timed run")
     parser.add_argument("--timeout", type=float, default=900, help="seconds per configuration")
     parser.add_argument("--json", action="store_true", help="print JSON rows instead of a table")
+    parser.add_argument("--zoo", action="store_true",
+                        help="benchmark the zoo models (--archs matches their tags) instead of bare architectures")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--size", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -87,7 +95,8 @@ def main(argv=None) -> int:
 
     import rsadapt
 
-    names = [n for n in rsadapt.list_models() if fnmatch.fnmatchcase(n, args.archs)]
+    pool = rsadapt.list_models(pretrained=True) if args.zoo else rsadapt.list_models()
+    names = [n for n in pool if fnmatch.fnmatchcase(n, args.archs)]
     if not names:
         print(f"no registered model matches {args.archs!r}", file=sys.stderr)
         return 2
@@ -96,7 +105,7 @@ def main(argv=None) -> int:
     if not args.json:
         print(f"# CPU, {args.threads} thread(s), torch inference_mode, median of {args.runs} run(s) "
               f"after {args.warmup} warm-up; peak = VmHWM − VmRSS before the forward")
-        print(f"{'arch':<16} {'params':>9} {'range':<12} {'size':>5} {'seconds':>9} {'Mpx/s':>7} {'peak MiB':>9}")
+        print(f"{'arch':<20} {'params':>9} {'range':<12} {'size':>5} {'seconds':>9} {'Mpx/s':>7} {'peak MiB':>9}")
     for name in names:
         for size in args.sizes:
             cmd = [sys.executable, __file__, "--worker", name, "--size", str(size), "--threads", str(args.threads),
@@ -106,18 +115,18 @@ def main(argv=None) -> int:
             try:
                 proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=args.timeout)
             except subprocess.TimeoutExpired:
-                print(f"{name:<16} {'':>9} {'':<12} {size:>5}   timeout after {args.timeout:.0f} s")
+                print(f"{name:<20} {'':>9} {'':<12} {size:>5}   timeout after {args.timeout:.0f} s")
                 continue
             if proc.returncode != 0:
                 reason = (proc.stderr.strip().splitlines() or ["?"])[-1]
-                print(f"{name:<16} {'':>9} {'':<12} {size:>5}   failed: {reason}")
+                print(f"{name:<20} {'':>9} {'':<12} {size:>5}   failed: {reason}")
                 continue
             row = json.loads(proc.stdout.strip().splitlines()[-1])
             row["mpx_per_s"] = size * size / 1e6 / row["seconds"]
             rows.append(row)
             if not args.json:
                 rng = f"[{row['disp_range'][0]},{row['disp_range'][1]})"
-                print(f"{name:<16} {row['params'] / 1e6:>8.2f}M {rng:<12} {size:>5} {row['seconds']:>9.3f} "
+                print(f"{name:<20} {row['params'] / 1e6:>8.2f}M {rng:<12} {size:>5} {row['seconds']:>9.3f} "
                       f"{row['mpx_per_s']:>7.3f} {row['peak_mib']:>9.0f}", flush=True)
     if args.json:
         print(json.dumps(rows, indent=2))

@@ -80,6 +80,8 @@ def _child(args) -> None:
     torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", "1"))))
     if args.arch == "pipeline":
         model = _pipeline_model().eval().to(args.device)
+    elif "." in args.arch or args.arch.startswith("local-dir:"):  # a zoo model with its weights
+        model = rsadapt.create_model(args.arch, pretrained=True).eval().to(args.device)
     else:
         net = rsadapt.create_model(args.arch, disp_range=(-16, 16), in_chans=3)
         model = rsadapt.adapt(net, disp_range=(-16, 16), normalization="image").eval().to(args.device)
@@ -95,7 +97,7 @@ def main() -> None:
     p.add_argument("--tile", type=int, default=1024)
     p.add_argument("--overlap", type=int, default=128)
     p.add_argument("--arch", default="hmsmnet_tiny",
-                   help="registered architecture (untrained), or 'pipeline' (one conv: I/O + tiling cost only)")
+                   help="zoo tag (with its weights), registered architecture (untrained), or 'pipeline' (one conv: I/O + tiling cost only)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--left")

@@ -189,7 +189,8 @@ def test_shift_strategy_learns_negative_shift_on_gwc_timm():
 def test_native_path_learns_negative_shift_on_hmsmnet():
     if "hmsmnet_tiny" not in rsadapt.list_models():
         pytest.skip("hmsmnet plugin not registered")
-    assert _learn_negative_shift("hmsmnet_tiny", (-8, 8), steps=150, lr=5e-3) < 1.0
+    # 300 steps at 2e-3: ~0.1 px with 1 or 2 threads (150 steps at 5e-3 was 0.95–1.98 px, thread dependent)
+    assert _learn_negative_shift("hmsmnet_tiny", (-8, 8), steps=300, lr=2e-3) < 1.0
 
 
 def test_compute_stats_equals_numpy_over_valid_pixels(tmp_path):

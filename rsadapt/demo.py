@@ -39,7 +39,7 @@ class DemoPlan:
     lr: float
 
 
-FULL = DemoPlan(size=160, n_train=16, n_val=4, n_test=5, crop=128, batch_size=2, epochs=5, steps_per_epoch=6, lr=2e-4)
+FULL = DemoPlan(size=160, n_train=16, n_val=4, n_test=6, crop=128, batch_size=2, epochs=8, steps_per_epoch=8, lr=2e-4)
 QUICK = DemoPlan(size=128, n_train=8, n_val=3, n_test=3, crop=96, batch_size=2, epochs=3, steps_per_epoch=5, lr=2e-4)
 
 

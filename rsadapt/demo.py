@@ -61,15 +61,15 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False, model: st
 
     plan = QUICK if quick else FULL
     out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        if not (out / "report.md").exists():
-            raise RsadaptError(f"{out}: exists and is not a previous demo output; choose another --out")
-        shutil.rmtree(out)  # a previous demo run: replace it whole
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and any(out.iterdir()) and not (out / "report.md").exists():
+        raise RsadaptError(f"{out}: exists and is not a previous demo output; choose another --out")
     t0 = time.perf_counter()
 
     _say(f"[1/4] loading zoo model {model}", quiet)
-    net = zoo.load_model(model, pretrained=True)
+    net = zoo.load_model(model, pretrained=True)  # a bad tag fails before anything is touched on disk
+    if out.exists():
+        shutil.rmtree(out)  # a previous demo run: replace it whole
+    out.mkdir(parents=True, exist_ok=True)
     dmin, dmax = net.disp_range
     train_spec = target_spec(plan.n_train, 10_000 + seed, plan.size, gt=False)
     val_spec = target_spec(plan.n_val, 20_000 + seed, plan.size)

@@ -3,6 +3,7 @@
 the others still load (``RSADAPT_STRICT_PLUGINS=1`` makes it an error)."""
 from __future__ import annotations
 
+import importlib
 import importlib.metadata as md
 import os
 import threading
@@ -117,14 +118,8 @@ def reload_plugins() -> PluginHost:
     global _host
     with _lock:
         _host = None
-    md_cache_clear()
+    importlib.invalidate_caches()  # see distributions installed since the last scan
     return get_host()
-
-
-def md_cache_clear() -> None:
-    import importlib
-
-    importlib.invalidate_caches()
 
 
 def register_plugin(plugin: Any, name: str | None = None) -> PluginInfo | None:

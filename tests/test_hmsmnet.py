@@ -77,10 +77,11 @@ def test_concat_volume_matches_its_definition_for_signed_shifts():
     vol = concat_cost_volume(left, right, kmin, kmax)
     assert vol.shape == (2, 6, kmax - kmin, 4, 11)
     for i, k in enumerate(range(kmin, kmax)):
-        assert torch.equal(vol[:, :3, i], left)
         for x in range(11):
-            expected = right[..., x - k] if 0 <= x - k < 11 else torch.zeros_like(right[..., 0])
-            assert torch.equal(vol[:, 3:, i, :, x], expected)
+            inside = 0 <= x - k < 11  # the authors zero-pad both halves where x − k leaves the image
+            zero = torch.zeros_like(right[..., 0])
+            assert torch.equal(vol[:, :3, i, :, x], left[..., x] if inside else zero)
+            assert torch.equal(vol[:, 3:, i, :, x], right[..., x - k] if inside else zero)
 
 
 def test_central_differences():
@@ -101,7 +102,7 @@ def test_rgb_weights_load_into_one_band_model_as_band_sums():
     with torch.inference_mode():
         a = rgb(left.expand(-1, 3, -1, -1), right.expand(-1, 3, -1, -1)).disparity
         b = gray(left, right).disparity
-    assert torch.allclose(a, b, atol=1e-4)
+    assert torch.allclose(a, b, atol=1e-3)  # float noise through ten residual blocks
 
 
 def test_bad_inputs_raise_rsadapt_error():

@@ -11,13 +11,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-# The authors' Keras code uses LeakyReLU(0.2) in the 3D and refinement parts, ReLU in the 2D features.
+# The authors' Keras code uses LeakyReLU(0.2) in the 3D part, ReLU in the 2D features, and Keras's
+# default LeakyReLU (slope 0.3) in the refinement.
 LEAKY_SLOPE = 0.2
+REFINE_SLOPE = 0.3
 
 
 class ConvBnAct2d(nn.Sequential):
     def __init__(self, in_ch: int, out_ch: int, kernel: int, stride: int = 1, dilation: int = 1,
-                 act: str | None = "relu") -> None:
+                 act: str | None = "relu", slope: float = LEAKY_SLOPE) -> None:
         layers: list[nn.Module] = [
             nn.Conv2d(in_ch, out_ch, kernel, stride, padding=dilation * (kernel - 1) // 2, dilation=dilation,
                       bias=False),
@@ -26,7 +28,7 @@ class ConvBnAct2d(nn.Sequential):
         if act == "relu":
             layers.append(nn.ReLU(inplace=True))
         elif act == "leaky":
-            layers.append(nn.LeakyReLU(LEAKY_SLOPE, inplace=True))
+            layers.append(nn.LeakyReLU(slope, inplace=True))
         super().__init__(*layers)
 
 
@@ -70,7 +72,8 @@ class FeatureExtractor(nn.Module):
 
 def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, kmin: int, kmax: int) -> torch.Tensor:
     """B×2C×D×H×W volume over the signed candidates k ∈ [kmin, kmax) (feature pixels): channel
-    block one is the left feature at x, block two the right feature at x − k (zero outside the image).
+    block one is the left feature at x, block two the right feature at x − k; where x − k leaves the
+    image both halves are zero (as the authors' Keras code pads the pair).
 
     Built without a loop over k: the right map is zero-padded so that every shift is a window of one
     ``unfold`` view, then the windows are reordered and copied once into the output.
@@ -84,6 +87,12 @@ def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, kmin: int, kmax:
     volume = left.new_empty(b, 2 * c, kmax - kmin, h, w)
     volume[:, :c] = left.unsqueeze(2)
     volume[:, c:] = shifted
+    # zero the left half where the right column x − k is outside [0, w)
+    for i, k in enumerate(range(kmin, kmax)):
+        if k > 0:
+            volume[:, :c, i, :, :min(k, w)] = 0
+        elif k < 0:
+            volume[:, :c, i, :, max(w + k, 0):] = 0
     return volume
 
 
@@ -174,7 +183,7 @@ class Refinement(nn.Module):
         super().__init__()
         layers, ch = [], 1 + 3 * in_chans
         for d in dilations:
-            layers.append(ConvBnAct2d(ch, width, 3, dilation=d, act="leaky"))
+            layers.append(ConvBnAct2d(ch, width, 3, dilation=d, act="leaky", slope=REFINE_SLOPE))
             ch = width
         self.convs = nn.Sequential(*layers)
         self.out = nn.Conv2d(width, 1, 3, padding=1)

@@ -135,6 +135,5 @@ def hmsmnet_lite(disp_range=(-64, 64), in_chans: int = 3, **kwargs) -> HMSMNet:
 
 
 def hmsmnet_tiny(disp_range=(-64, 64), in_chans: int = 3, **kwargs) -> HMSMNet:
-    """For tests: 4/8 channels and two residual blocks."""
-    return _build(disp_range, in_chans, {"width": 4, "hourglass_width": 4, "refine_width": 8,
-                                         "dilations": (1, 2)}, kwargs)
+    """For tests: 4 channels (8 in the refinement); the same structure as the others."""
+    return _build(disp_range, in_chans, {"width": 4, "hourglass_width": 4, "refine_width": 8}, kwargs)

@@ -152,6 +152,7 @@ class ArrayRaster:
         array = np.asarray(array)
         self.array = array[..., None] if array.ndim == 2 else array
         self.shape = self.array.shape
+        self.dtype = self.array.dtype
         self.nodata = nodata
 
     def read_window(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
@@ -171,6 +172,72 @@ def data_mask(window: np.ndarray, nodata: float | None = None) -> np.ndarray:
     return mask
 
 
+def finite_or_zero(window: np.ndarray) -> np.ndarray:
+    """``window`` (H×W×C float) with every pixel that has a NaN / Inf band set to 0 in all bands: such a
+    pixel is nodata (the network never sees the non-finite value, which would spread over the whole
+    prediction through convolutions and normalisation)."""
+    if not np.issubdtype(window.dtype, np.floating):
+        return window
+    bad = ~np.all(np.isfinite(window), axis=-1)
+    if bad.any():
+        window = window.copy() if not window.flags.writeable else window
+        window[bad] = 0
+    return window
+
+
+def count_nonfinite(raster, rows: int = 512) -> int:
+    """Pixels of a raster with a NaN / Inf band (0 for integer rasters), streamed in row bands."""
+    if not np.issubdtype(np.dtype(raster.dtype), np.floating):
+        return 0
+    h, w = raster.shape[:2]
+    bad = 0
+    for y0, y1 in _row_bands(h, rows):
+        win = np.asarray(raster.read_window(y0, y1, 0, w)).reshape(y1 - y0, w, -1)
+        bad += int(np.count_nonzero(~np.all(np.isfinite(win), axis=-1)))
+    return bad
+
+
+def check_tiling(tile, overlap, align: int = 1) -> None:
+    """One-line errors for tile / overlap values the tiler cannot honour (before any rounding)."""
+    if not isinstance(tile, (int, np.integer)) or isinstance(tile, bool) or tile <= 0:
+        raise RsadaptError(f"--tile must be a positive number of pixels, got {tile}")
+    if not isinstance(overlap, (int, np.integer)) or isinstance(overlap, bool) or overlap < 0:
+        raise RsadaptError(f"--overlap must be a number of pixels >= 0, got {overlap}")
+    if tile < align:
+        raise RsadaptError(f"--tile {tile} is smaller than the model's divisor {align}: tiles must be at least "
+                           f"{align} px (a multiple of {align})")
+    if overlap >= tile:
+        raise RsadaptError(f"--overlap {overlap} must be smaller than --tile {tile}")
+
+
+# A lower bound of what one disparity candidate costs per pixel of the 1/4-resolution grid the
+# networks here build their finest cost volume on: 16 float32 channels (real volumes hold 2x-4x more,
+# plus the aggregation's intermediates).
+COST_BYTES_PER_CANDIDATE = 16 * 4
+from .utils import MEMORY_LIMIT_ENV, memory_limit  # noqa: E402  (re-exported)
+
+
+def cost_volume_bytes(disp_range, height: int, width: int) -> int:
+    """Lower-bound estimate of the cost volume of one ``height``×``width`` input over ``disp_range``."""
+    dmin, dmax = (int(v) for v in disp_range)
+    candidates = max(-(-(dmax - dmin) // 4), 1)
+    return candidates * (-(-int(height) // 4)) * (-(-int(width) // 4)) * COST_BYTES_PER_CANDIDATE
+
+
+def check_cost_volume(model, height: int, width: int, device=None, what: str = "input") -> None:
+    """Refuse, before any allocation, a disparity range whose cost volume cannot fit in memory."""
+    disp_range = getattr(model, "disp_range", None)
+    if disp_range is None:
+        return
+    need = cost_volume_bytes(disp_range, height, width)
+    limit, source = memory_limit(device)
+    if need > limit:
+        gib = 2 ** 30
+        raise RsadaptError(f"--disp-range {int(disp_range[0])} {int(disp_range[1])} needs a cost volume of at least "
+                           f"{need / gib:.1f} GiB for a {height}x{width} {what}, more than the {limit / gib:.1f} GiB "
+                           f"limit ({source}); narrow the range or use smaller tiles (--tile)")
+
+
 def _row_bands(height: int, rows: int) -> Iterator[tuple[int, int]]:
     for y0 in range(0, height, rows):
         yield y0, min(y0 + rows, height)
@@ -186,6 +253,8 @@ def scene_band_stats(raster, rows: int = 512) -> tuple[np.ndarray, np.ndarray]:
     for y0, y1 in _row_bands(h, rows):
         win = np.asarray(raster.read_window(y0, y1, 0, w)).reshape(y1 - y0, w, c)
         m = np.any(win != 0, axis=-1)
+        if np.issubdtype(win.dtype, np.floating):
+            m &= np.all(np.isfinite(win), axis=-1)  # NaN / Inf pixels are nodata
         vals = win[m].astype(np.float64)
         count += vals.shape[0]
         total += vals.sum(axis=0)
@@ -245,6 +314,7 @@ class TiledPredictor:
             raise RsadaptError(f"blend ramp {ramp!r} not one of {', '.join(RAMPS)}")
         self.model = model
         self.align = int(align) if align else model_divisor(model)
+        check_tiling(tile, overlap, self.align)
         self.tile = int(math.ceil(int(tile) / self.align) * self.align)
         self.overlap = int(math.ceil(int(overlap) / self.align) * self.align)
         if not 0 <= self.overlap < self.tile:
@@ -279,17 +349,21 @@ class TiledPredictor:
         if _uses_image_normalization(self.model):
             norm = _SceneNorm(scene_band_stats(left), scene_band_stats(right))
         windows = self.windows(h, w)
+        check_cost_volume(self.model, max(y1 - y0 for y0, y1, _, _ in windows),
+                          max(x1 - x0 for _, _, x0, x1 in windows), self.device, what="tile")
         bypass = _bypassed_normalizer(self.model) if norm is not None else contextlib.nullcontext()
         from tqdm.auto import tqdm
 
         disable = (not _stderr_is_tty()) if self.progress is None else (not self.progress)
         with bypass, tqdm(total=len(windows), desc="tiles", unit="tile", disable=disable) as bar:
             for y0, y1, x0, x1 in windows:
-                lw = np.asarray(left.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1).astype(np.float32)
+                lw = finite_or_zero(np.asarray(left.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1)
+                                    .astype(np.float32))
                 if not data_mask(lw, left_nodata).any():
                     bar.update(1)
                     continue  # a tile of nodata: its pixels are nodata in the output anyway
-                rw = np.asarray(right.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1).astype(np.float32)
+                rw = finite_or_zero(np.asarray(right.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1)
+                                    .astype(np.float32))
                 if norm is not None:
                     lw, rw = _zscore(lw, norm.left), _zscore(rw, norm.right)
                 d_left, d_right = self._infer(lw, rw, want_right)
@@ -343,4 +417,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["TiledPredictor", "ArrayRaster", "tile_starts", "blend_weights", "data_mask", "scene_band_stats",
+           "finite_or_zero", "count_nonfinite", "check_tiling", "check_cost_volume", "cost_volume_bytes",
            "model_divisor", "border_reach", "overlap_for_reach", "predict_scene", "predict_batch", "DEFAULT_TILE", "DEFAULT_OVERLAP", "OUTPUT_NODATA"]

@@ -13,12 +13,27 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .utils import make_temp_beside
-
 from .errors import RsadaptError
-from .predict import (DEFAULT_OVERLAP, DEFAULT_TILE, OUTPUT_NODATA, TiledPredictor, _row_bands, data_mask)
+from .predict import (DEFAULT_OVERLAP, DEFAULT_TILE, OUTPUT_NODATA, TiledPredictor, _row_bands, count_nonfinite,
+                      data_mask)
+from .utils import OutputError, OutputSet, check_output, make_temp_beside, os_reason, output_error
 
 _WRITE_TILE = 256
+
+
+def _allocate(fd: int, size: int) -> None:
+    """Reserve ``size`` zero bytes on disk: a memory map of a sparse file dies of SIGBUS (no message) when
+    the disk fills up mid-run; reserved blocks fail here instead, with ENOSPC, before any work."""
+    if size == 0:
+        return
+    try:
+        os.posix_fallocate(fd, 0, size)
+    except OSError as exc:
+        if exc.errno not in (getattr(__import__("errno"), "EOPNOTSUPP", 95), 22):  # not supported here
+            raise
+        os.ftruncate(fd, size)
+    except AttributeError:  # no posix_fallocate on this platform
+        os.ftruncate(fd, size)
 
 
 class _MemmapAccumulator:
@@ -27,14 +42,20 @@ class _MemmapAccumulator:
     def __init__(self, folder: Path, height: int, width: int, views: tuple[str, ...]) -> None:
         self.height, self.width = height, width
         self.paths: dict[str, str] = {}
-        for name in (*views, "weights"):
-            fd, path = tempfile.mkstemp(prefix=f".rsadapt-{name}-", suffix=".f32", dir=folder)
-            os.close(fd)
-            with open(path, "r+b") as fh:  # sparse, zero-filled file of the full size
-                fh.truncate(height * width * 4)
-            self.paths[name] = path
         self._band: tuple[int, int] | None = None
         self._maps: dict[str, np.memmap] = {}
+        try:
+            for name in (*views, "weights"):
+                fd, path = tempfile.mkstemp(prefix=f".rsadapt-{name}-", suffix=".f32", dir=folder)
+                self.paths[name] = path
+                try:
+                    _allocate(fd, height * width * 4)
+                finally:
+                    os.close(fd)
+        except OSError as exc:
+            self.remove()
+            raise OutputError(f"cannot create the {height}x{width} prediction buffers in {folder}: "
+                              f"{os_reason(exc)}") from None
 
     def band(self, name: str, y0: int, y1: int, mode: str = "r+") -> np.memmap:
         return np.memmap(self.paths[name], dtype=np.float32, mode=mode, offset=y0 * self.width * 4,
@@ -83,23 +104,43 @@ def _output_tiles(acc: _MemmapAccumulator, view: str, raster, nodata_in) -> Iter
             yield np.ascontiguousarray(d[:, x0:x0 + _WRITE_TILE], dtype=np.float32)
 
 
-def _write_tiled_tiff(path: Path, tiles: Iterator[np.ndarray], height: int, width: int, georef: dict) -> None:
+def _write_tiled_tiff(path: Path, tiles: Iterator[np.ndarray], height: int, width: int, georef: dict) -> str:
+    """The tiled float32 GeoTIFF in a temp file beside ``path``; returns the temp name (renamed by the caller
+    once every output of the command is written)."""
     import tifffile
 
     from .io.tiff import georef_extratags
 
     georef = {k: v for k, v in (georef or {}).items() if k != "GDAL_NODATA"}
-    fd, tmp = make_temp_beside(path)
+    try:
+        fd, tmp = make_temp_beside(path)
+    except OSError as exc:
+        raise output_error(path, exc) from None
     os.close(fd)
     try:
         tifffile.imwrite(tmp, tiles, shape=(height, width), dtype=np.float32, tile=(_WRITE_TILE, _WRITE_TILE),
                          photometric="minisblack", compression="zlib",
                          extratags=georef_extratags(georef, nodata=OUTPUT_NODATA))
-        os.replace(tmp, path)
-    except BaseException:
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, RsadaptError):
+            raise output_error(path, exc) from None
         raise
+    return tmp
+
+
+def warn_nonfinite(path, raster) -> int:
+    """Warn (one line) when a float image holds NaN / Inf pixels: they are predicted as nodata."""
+    import sys
+
+    bad = count_nonfinite(raster)
+    if bad:
+        print(f"rsadapt: warning: {path}: {bad} NaN/Inf pixel(s) of {raster.shape[0] * raster.shape[1]} treated "
+              f"as nodata", file=sys.stderr)
+    return bad
 
 
 def _georef_of(path: Path) -> dict:
@@ -122,10 +163,12 @@ def predict_scene(model, left_path, right_path, out_path, *, right_out=None, til
     from .io import image_info, open_raster
 
     left_path, right_path, out_path = Path(left_path), Path(right_path), Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
+    check_output(out_path, inputs=(left_path, right_path), what="--out")
     if right_out is not None:
         right_out = Path(right_out)
-        right_out.parent.mkdir(parents=True, exist_ok=True)
+        if os.path.abspath(right_out) == os.path.abspath(out_path):
+            raise OutputError(f"--right-out {right_out} is the same file as --out")
+        check_output(right_out, inputs=(left_path, right_path, out_path), what="--right-out")
     left_nodata = nodata if nodata is not None else image_info(left_path).nodata
     right_nodata = nodata if nodata is not None else image_info(right_path).nodata
     tiler = TiledPredictor(model, tile=tile, overlap=overlap, ramp=ramp, device=device, progress=progress)
@@ -135,16 +178,24 @@ def predict_scene(model, left_path, right_path, out_path, *, right_out=None, til
         if tuple(right.shape[:2]) != (h, w):
             raise RsadaptError(f"left image {left_path} is {h}x{w} but right image {right_path} is "
                                f"{right.shape[0]}x{right.shape[1]}")
+        if left.shape[2] != right.shape[2]:
+            raise RsadaptError(f"left image {left_path} has {left.shape[2]} band(s) but right image {right_path} "
+                               f"has {right.shape[2]}")
+        warn_nonfinite(left_path, left)
+        warn_nonfinite(right_path, right)
         views = ("left", "right") if right_out is not None else ("left",)
         acc = _MemmapAccumulator(out_path.parent, h, w, views)
         try:
-            tiler.run(left, right, accumulate=acc, want_right=right_out is not None, left_nodata=left_nodata,
-                      right_nodata=right_nodata)
-            acc.finish()
-            _write_tiled_tiff(out_path, _output_tiles(acc, "left", left, left_nodata), h, w, _georef_of(left_path))
-            if right_out is not None:
-                _write_tiled_tiff(right_out, _output_tiles(acc, "right", right, right_nodata), h, w,
-                                  _georef_of(right_path))
+            with OutputSet() as outputs:  # both outputs appear together, after everything succeeded
+                tiler.run(left, right, accumulate=acc, want_right=right_out is not None, left_nodata=left_nodata,
+                          right_nodata=right_nodata)
+                acc.finish()
+                outputs.stage_temp(_write_tiled_tiff(out_path, _output_tiles(acc, "left", left, left_nodata), h, w,
+                                                     _georef_of(left_path)), out_path)
+                if right_out is not None:
+                    outputs.stage_temp(_write_tiled_tiff(right_out, _output_tiles(acc, "right", right, right_nodata),
+                                                         h, w, _georef_of(right_path)), right_out)
+                outputs.commit()
         finally:
             acc.remove()
     seconds = time.perf_counter() - start
@@ -211,9 +262,23 @@ def predict_batch(model, spec: str, out_dir, *, right_view: bool = False, **kwar
     """:func:`predict_scene` over every pair of a batch spec; outputs ``OUT_DIR/<left stem>_disp.tif``
     (and ``_disp_right.tif``)."""
     out_dir = Path(out_dir)
-    results = []
-    for left, right in batch_pairs(spec):
+    pairs = batch_pairs(spec)
+    jobs, by_stem = [], {}
+    for left, right in pairs:  # every name clash is refused before the first prediction
+        if left.stem in by_stem:
+            raise RsadaptError(f"batch spec {spec!r}: {by_stem[left.stem]} and {left} share the file stem "
+                               f"{left.stem!r}, so both would be written to {out_dir / (left.stem + '_disp.tif')}; "
+                               f"rename one of them")
+        by_stem[left.stem] = left
         out = out_dir / f"{left.stem}_disp.tif"
         right_out = out_dir / f"{left.stem}_disp_right.tif" if right_view else None
+        jobs.append((left, right, out, right_out))
+    inputs = {os.path.abspath(p) for pair in pairs for p in pair}
+    for _, _, out, right_out in jobs:
+        for target in (out, right_out):
+            if target is not None and os.path.abspath(target) in inputs:
+                raise OutputError(f"--out-dir {out_dir}: output {target} is also an input; refusing to overwrite it")
+    results = []
+    for left, right, out, right_out in jobs:
         results.append(predict_scene(model, left, right, out, right_out=right_out, **kwargs))
     return results

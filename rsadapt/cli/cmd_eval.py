@@ -36,6 +36,19 @@ def run(args) -> int:
 
     if args.max_samples is not None and args.max_samples < 1:
         raise RsadaptError(f"--max-samples must be >= 1, got {args.max_samples}")
+    from ..evaluate.model_arg import check_device
+    from ..utils import OutputSet, check_output, ensure_folder
+    from .cmd_predict import check_tile_arguments
+
+    check_tile_arguments(args.tile, args.overlap)
+    check_device(args.device)
+    # unwritable reports fail now, not after the whole evaluation
+    if args.json:
+        check_output(args.json, what="--json")
+    if args.md:
+        check_output(args.md, inputs=(args.json,), what="--md")
+    if args.save_pred:
+        ensure_folder(Path(args.save_pred), "--save-pred")
     datasets = open_datasets(args.dataset)  # a bad spec fails before the model is built
     in_chans = args.in_chans or getattr(datasets[0][1], "bands", None)
     model = resolve_model(args.model, disp_range=args.disp_range, normalization=args.normalization,
@@ -47,10 +60,10 @@ def run(args) -> int:
     for name, ds in result["datasets"].items():
         print(f"== {name}  ({ds['n_images']} images, {ds['n_pixels']} px, {ds['seconds_per_image']:.3f} s/img)")
         print(format_metrics(ds))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(json_ready(result), indent=2) + "\n")
-    if args.md:
-        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.md).write_text(markdown_report(result))
+    with OutputSet() as outputs:  # both reports appear together, or neither
+        if args.json:
+            outputs.stage_bytes(args.json, (json.dumps(json_ready(result), indent=2) + "\n").encode(), "--json")
+        if args.md:
+            outputs.stage_bytes(args.md, markdown_report(result).encode(), "--md")
+        outputs.commit()
     return 0

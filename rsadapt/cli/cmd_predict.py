@@ -39,6 +39,24 @@ def _overlap(text: str):
         raise __import__("argparse").ArgumentTypeError(f"--overlap must be an integer or 'auto', got {text!r}") from None
 
 
+def check_tile_arguments(tile, overlap) -> None:
+    """--tile / --overlap as the help describes them: positive tile, overlap > 0 (3/8 of it must exceed the
+    reach of the tile border, which 0 never does) and smaller than the tile."""
+    from ..errors import RsadaptError
+
+    if tile is not None and tile <= 0:
+        raise RsadaptError(f"--tile must be a positive number of pixels, got {tile}")
+    if overlap is None or overlap == "auto":
+        return
+    if overlap < 0:
+        raise RsadaptError(f"--overlap must be a positive number of pixels or 'auto', got {overlap}")
+    if overlap == 0:
+        raise RsadaptError("--overlap 0 is not allowed: 3/8 of the overlap must exceed the reach of the tile border "
+                           "(use 'auto' to measure it)")
+    if tile is not None and overlap >= tile:
+        raise RsadaptError(f"--overlap {overlap} must be smaller than --tile {tile}")
+
+
 def auto_overlap(model, tile: int) -> int:
     """Overlap from the measured border reach of ``model``, capped at half a tile (with a warning)."""
     import sys
@@ -59,6 +77,7 @@ def auto_overlap(model, tile: int) -> int:
 def run(args) -> int:
     from ..errors import RsadaptError
     from ..evaluate import resolve_model
+    from ..evaluate.model_arg import check_device
     from ..io import image_info
     from ..predict import predict_batch, predict_scene
 
@@ -69,6 +88,18 @@ def run(args) -> int:
             raise RsadaptError("--batch replaces --left/--right/--out/--right-out (use --right-view); give one or the other")
     elif not (args.left and args.right and args.out):
         raise RsadaptError("predict needs --left L --right R --out D.tif (or --batch SPEC --out-dir DIR)")
+    check_tile_arguments(args.tile, args.overlap)
+    check_device(args.device)
+    if not args.batch:  # refuse an unwritable output or one that is an input before loading anything
+        from ..utils import check_output
+
+        from ..io._common import existing_file
+
+        existing_file(args.left)
+        existing_file(args.right)
+        check_output(args.out, inputs=(args.left, args.right), what="--out")
+        if args.right_out:
+            check_output(args.right_out, inputs=(args.left, args.right, args.out), what="--right-out")
     in_chans = args.in_chans
     if in_chans is None and args.left:
         in_chans = image_info(args.left).bands

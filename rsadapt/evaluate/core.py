@@ -78,20 +78,40 @@ class Evaluator:
         self.tile = tile or DEFAULT_TILE
         self.overlap = DEFAULT_OVERLAP if overlap is None else overlap
         self.progress = progress
+        self.nonfinite_pixels = 0  # NaN / Inf input pixels seen (treated as nodata)
 
     def predict(self, left: torch.Tensor, right: torch.Tensor, nodata=None) -> np.ndarray:
         """H×W float32 left disparity of one C×H×W raw pair (whole, or tiled when too large)."""
         if tuple(left.shape) != tuple(right.shape):
             raise RsadaptError(f"left and right images differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
         h, w = left.shape[-2:]
+        # NaN / Inf input pixels are nodata, pixel by pixel: zeroed before the network (one would spread
+        # over the whole prediction), and the left view's ones get no prediction.
+        bad_left = bad_right = None
+        if left.is_floating_point():
+            bad_left = ~torch.isfinite(left).all(dim=0)
+            bad_right = ~torch.isfinite(right).all(dim=0)
+            if bad_left.any():
+                left = left.masked_fill(bad_left[None], 0)
+            if bad_right.any():
+                right = right.masked_fill(bad_right[None], 0)
+            self.nonfinite_pixels += int(bad_left.sum()) + int(bad_right.sum())
         if h * w <= self.max_whole_pixels:
+            from ..predict import check_cost_volume
+
+            check_cost_volume(self.model, h, w, self.device, what="image")
             with torch.inference_mode():
                 out = self.model(left[None].to(self.device, torch.float32), right[None].to(self.device, torch.float32))
-            return out.disparity[0, 0].float().cpu().numpy()
-        from ..predict import TiledPredictor
+            disp = out.disparity[0, 0].float().cpu().numpy()
+        else:
+            from ..predict import TiledPredictor
 
-        tiler = TiledPredictor(self.model, tile=self.tile, overlap=self.overlap, device=self.device, progress=False)
-        disp, _ = tiler.predict_arrays(left.numpy().transpose(1, 2, 0), right.numpy().transpose(1, 2, 0), nodata=nodata)
+            tiler = TiledPredictor(self.model, tile=self.tile, overlap=self.overlap, device=self.device, progress=False)
+            disp, _ = tiler.predict_arrays(left.numpy().transpose(1, 2, 0), right.numpy().transpose(1, 2, 0),
+                                           nodata=nodata)
+        if bad_left is not None and bad_left.any():
+            disp = disp.copy()
+            disp[bad_left.numpy()] = np.nan
         return disp
 
     def run_dataset(self, name: str, dataset, *, save_pred: Path | None = None,
@@ -102,6 +122,7 @@ class Evaluator:
         if n == 0:
             raise RsadaptError(f"dataset {name!r} is empty")
         acc = MetricAccumulator()
+        self.nonfinite_pixels = 0
         seconds: list[float] = []
         extras: list[dict] = []
         pred_dir = Path(save_pred) / _folder_name(name) if save_pred is not None else None
@@ -126,6 +147,14 @@ class Evaluator:
             if pred_dir is not None:
                 self._save(pred_dir, image_id, sample, pred, gt, valid, metrics)
         res = acc.result()
+        import sys
+
+        if self.nonfinite_pixels:
+            print(f"rsadapt: warning: dataset {name!r}: {self.nonfinite_pixels} NaN/Inf input pixel(s) treated as "
+                  f"nodata", file=sys.stderr)
+        if not res["n_pixels"]:
+            print(f"rsadapt: warning: dataset {name!r}: no valid ground-truth pixel in {n} image(s) (all nodata); "
+                  f"its metrics are undefined (NaN)", file=sys.stderr)
         entry = {k: res["pixel"][k] for k in PIXEL_KEYS}
         entry.update({"n_images": res["n_images"], "n_pixels": res["n_pixels"], "image_mean": res["image_mean"],
                       "per_image": [{**row, **extra} for row, extra in zip(res["per_image"], extras)],

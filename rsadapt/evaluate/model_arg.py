@@ -7,18 +7,49 @@ from pathlib import Path
 from ..errors import RsadaptError
 
 
+def check_device(name):
+    """``torch.device(name)`` when this machine has it; else a one-line error naming it (before any work)."""
+    import torch
+
+    if name is None:
+        return None
+    if isinstance(name, torch.device):
+        dev = name
+    else:
+        try:
+            dev = torch.device(str(name))
+        except (RuntimeError, ValueError):
+            raise RsadaptError(f"--device {name!r} is not a device name (cpu, cuda, cuda:1, mps)") from None
+    if dev.type == "cpu":
+        return dev
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise RsadaptError(f"--device {name}: no CUDA GPU is available on this machine (use --device cpu)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise RsadaptError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+        return dev
+    if dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise RsadaptError(f"--device {name}: MPS is not available on this machine (use --device cpu)")
+    try:
+        torch.empty(1, device=dev)
+    except Exception:  # noqa: BLE001 - any backend refusal means the device is not usable here
+        raise RsadaptError(f"--device {name}: not available on this machine (use --device cpu)") from None
+    return dev
+
+
 def resolve_model(spec, *, disp_range=None, normalization: str | None = None, in_chans: int | None = None,
                   device=None):
     """The adapted model ``spec`` names, in eval mode on ``device``. An ``nn.Module`` passes through."""
     import torch
 
+    dev = check_device(device)
     if isinstance(spec, torch.nn.Module):
         model = spec
     else:
         model = _load(str(spec), disp_range=disp_range, normalization=normalization, in_chans=in_chans)
     model.eval()
-    if device is not None:
-        model.to(torch.device(device))
+    if dev is not None:
+        model.to(dev)
     return model
 
 
@@ -42,6 +73,10 @@ def _load(spec: str, *, disp_range, normalization, in_chans):
     if not looks_like_path and "." not in spec:
         raise RsadaptError(f"unknown model {spec!r}: not an architecture, a zoo tag or a model directory "
                            f"(see `rsadapt models` and `rsadapt zoo list`)")
+    for flag, value in (("--disp-range", disp_range), ("--normalization", normalization)):
+        if value is not None:  # a trained model's range and normalisation are in its card
+            raise RsadaptError(f"{flag} applies to a bare architecture only; {spec!r} is a trained model whose "
+                               f"card sets it (drop {flag})")
     try:
         from .. import zoo
     except ModuleNotFoundError as exc:

@@ -12,7 +12,7 @@ import tifffile
 from ..errors import RsadaptError
 from ._common import TIFF_SUFFIXES, existing_file, suffix_of
 from .readers import read_image
-from .tiff import _one_line, hwc_order, to_hwc
+from .tiff import _one_line, check_tiff_sizes, hwc_order, to_hwc
 
 
 class Raster:
@@ -37,7 +37,21 @@ class Raster:
             self._tif = tifffile.TiffFile(self.path)
             series = self._tif.series[0]
         except Exception as exc:
+            if self._tif is not None:
+                self._tif.close()
             raise RsadaptError(f"cannot read TIFF {self.path}: {_one_line(exc)}") from exc
+        try:
+            self._open_series(series)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_series(self, series) -> None:
+        # the header must agree with the file before a window is mapped or decoded; a series read whole
+        # (multi-page compressed) must also fit in memory
+        windowed = series.dataoffset is not None or (len(series.pages) == 1 and
+                                                     getattr(series.pages[0], "imagedepth", 1) == 1)
+        self._guarded(lambda: check_tiff_sizes(self._tif, self.path, whole=not windowed))
         self._axes = series.axes
         yi, xi, rest = hwc_order(series.axes)
         self.shape = (series.shape[yi], series.shape[xi], int(np.prod([series.shape[i] for i in rest])) if rest else 1)

@@ -47,9 +47,62 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+# Most bytes one stored byte can decode to, per TIFF compression code: none (exact), LZW (its 12-bit
+# table is reset every 4094 codes), deflate (1032:1 at best), PackBits (128 bytes from 2). Other codecs
+# (zstd, LZMA, JPEG...) are bounded by the memory limit only.
+_MAX_RATIO = {1: 1, 5: 2100, 8: 1100, 32946: 1100, 32773: 64}
+_MAX_SERIES_PAGES_CHECKED = 100_000
+
+
+def check_tiff_sizes(tif, path, *, whole: bool = True) -> None:
+    """Compare what the header declares with what the file holds, before anything is allocated: every
+    strip / tile must lie inside the file, uncompressed data must be as large as the declared image,
+    compressed data cannot decode to more than its codec allows, and (``whole``) the decoded image must
+    fit in memory. A tiny file that declares a huge image is refused with a line naming both sizes."""
+    size = int(tif.filehandle.size)
+    series = tif.series[0]
+    dtype = np.dtype(series.dtype)
+    shape = tuple(int(v) for v in series.shape)
+    declared = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    dims = "x".join(str(v) for v in shape)
+    if declared == 0:
+        raise RsadaptError(f"cannot read TIFF {path}: it declares an empty {dims} image")
+    stored = 0
+    for i, page in enumerate(series.pages):
+        if i >= _MAX_SERIES_PAGES_CHECKED or page is None:
+            break
+        offsets, counts = page.dataoffsets, page.databytecounts
+        if len(offsets) != len(counts) or not len(offsets):
+            raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image but page {i} has no (or mismatched) strip "
+                               f"offsets and byte counts")
+        for off, count in zip(offsets, counts):
+            if off + count > size:
+                raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image whose data ends at byte {off + count}, "
+                                   f"beyond the end of the {size}-byte file (truncated or corrupt header)")
+        stored += int(sum(int(c) for c in counts))
+        compression = int(getattr(page, "compression", 1))
+        page_bytes = int(np.prod([int(v) for v in page.shape], dtype=object)) * dtype.itemsize
+        ratio = _MAX_RATIO.get(compression)
+        if compression == 1 and int(sum(int(c) for c in counts)) < page_bytes and \
+                getattr(page, "bitspersample", 8) not in (1, 2, 4):
+            raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image ({page_bytes} bytes uncompressed) but holds "
+                               f"only {int(sum(int(c) for c in counts))} bytes of pixel data")
+        if ratio is not None and compression != 1 and page_bytes > ratio * int(sum(int(c) for c in counts)) + 65536:
+            raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image ({page_bytes} bytes) that its "
+                               f"{int(sum(int(c) for c in counts))} bytes of compressed data cannot hold")
+    if whole:
+        from ..utils import memory_limit
+
+        limit, source = memory_limit()
+        if declared > limit:
+            raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image of {declared / 2 ** 30:.1f} GiB, more than "
+                               f"the {limit / 2 ** 30:.1f} GiB limit ({source}) for reading it whole")
+
+
 @contextmanager
-def open_tiff(path):
-    """``tifffile.TiffFile`` whose every failure (truncated, corrupt, not a TIFF) is an RsadaptError naming the file."""
+def open_tiff(path, *, whole: bool = True):
+    """``tifffile.TiffFile`` whose every failure (truncated, corrupt, not a TIFF, a header declaring more
+    than the file holds) is an RsadaptError naming the file."""
     p = existing_file(path)
     try:
         tif = tifffile.TiffFile(p)
@@ -58,6 +111,7 @@ def open_tiff(path):
     try:
         if not tif.series:
             raise RsadaptError(f"TIFF {p} holds no image")
+        check_tiff_sizes(tif, p, whole=whole)
         yield tif
     except RsadaptError:
         raise
@@ -128,7 +182,7 @@ def read_tiff_with_tags(path) -> tuple[np.ndarray, dict[str, Any]]:
 
 def tiff_info(path) -> ImageInfo:
     """Header-only description of a TIFF (no pixel is decoded)."""
-    with open_tiff(path) as tif:
+    with open_tiff(path, whole=False) as tif:
         series = tif.series[0]
         yi, xi, rest = hwc_order(series.axes)
         shape = series.shape
@@ -143,7 +197,7 @@ def tiff_info(path) -> ImageInfo:
 
 def read_georef(path) -> dict[str, Any]:
     """GeoTIFF tags of a TIFF (``{}`` when it has none), keyed by the names of :data:`GEO_TAGS`."""
-    with open_tiff(path) as tif:
+    with open_tiff(path, whole=False) as tif:
         return _georef_of(tif.pages[0])
 
 

@@ -32,6 +32,24 @@ class PluginInfo:
         return asdict(self)
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _dist_name(ep) -> str:
+    dist = getattr(ep, "dist", None)
+    try:
+        name = getattr(dist, "name", None) or (dist.metadata["Name"] if dist is not None else "")
+    except Exception:  # noqa: BLE001 - broken metadata: an unnamed third-party package
+        name = ""
+    return str(name or "").lower().replace("_", "-")
+
+
+def _is_builtin(ep) -> bool:
+    """An entry point of the rsadapt distribution itself (the built-in plugins)."""
+    return _dist_name(ep) == "rsadapt"
+
+
 def _env_flag(name: str) -> bool:
     return os.environ.get(name, "").strip().lower() in {"1", "true", "yes", "on"}
 
@@ -48,17 +66,25 @@ class PluginHost:
     def load_entry_points(self) -> None:
         if _env_flag("RSADAPT_DISABLE_PLUGIN_AUTOLOAD"):
             return
-        seen: set[str] = set()
-        for ep in sorted(md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            if ep.name in seen:  # the same distribution visible twice on sys.path
-                continue
-            seen.add(ep.name)
+        seen: dict[str, str] = {}
+        # rsadapt's own plugins first: a third-party plugin can never take a built-in name (the first
+        # registration keeps a name, a later duplicate fails naming both plugins)
+        for ep in sorted(md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (not _is_builtin(e), e.name)):
             dist = getattr(ep, "dist", None)
             version = getattr(dist, "version", "") or ""
+            dist_name = _dist_name(ep)
+            if ep.name in seen:
+                if seen[ep.name] != dist_name:  # another package reusing a plugin name: it does not get it
+                    self._fail(ep.name, version, ep.value, f"plugin name {ep.name!r} of package {dist_name!r} is "
+                               f"already taken by package {seen[ep.name]!r}")
+                continue  # else the same distribution visible twice on sys.path
+            seen[ep.name] = dist_name
             try:
                 module = ep.load()
-            except Exception as exc:  # noqa: BLE001 - any import failure is reported, not fatal
-                self._fail(ep.name, version, ep.value, f"import failed: {type(exc).__name__}: {exc}")
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:  # noqa: BLE001 - any import failure (SystemExit too) is reported
+                self._fail(ep.name, version, ep.value, f"import failed: {type(exc).__name__}: {_one_line(exc)}")
                 continue
             self.register_plugin(module, ep.name, version=version, module_name=ep.value)
 
@@ -66,24 +92,31 @@ class PluginHost:
         """Register one plugin object and run its registration hooks, isolated from the others."""
         module_name = module_name or getattr(plugin, "__name__", type(plugin).__name__)
         version = version or str(getattr(plugin, "__version__", ""))
+        if any(info.name == name and info.status == "loaded" for info in self.plugins):
+            return self._fail(name, version, module_name, f"plugin name {name!r} is already taken by a loaded plugin")
         try:
             self.pm.register(plugin, name=name)
             self.pm.check_pending()
-        except Exception as exc:  # noqa: BLE001
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001
             if self.pm.is_registered(plugin):
                 self.pm.unregister(plugin)
-            return self._fail(name, version, module_name, f"invalid hooks: {exc}")
+            return self._fail(name, version, module_name, f"invalid hooks: {_one_line(exc)}")
         try:
             for hook, registry in ((self.pm.hook.rsadapt_register_models, self.models),
                                    (self.pm.hook.rsadapt_register_datasets, self.datasets)):
                 for impl in hook.get_hookimpls():
                     if impl.plugin is plugin:
                         impl.function(registry=ScopedRegistry(registry, name))
-        except Exception as exc:  # noqa: BLE001
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - SystemExit from a hook is a failed plugin, not an exit
             self.models.remove_plugin(name)
             self.datasets.remove_plugin(name)
             self.pm.unregister(plugin)
-            return self._fail(name, version, module_name, f"registration failed: {exc}")
+            reason = _one_line(exc) if isinstance(exc, Exception) else f"{type(exc).__name__}: {_one_line(exc)}"
+            return self._fail(name, version, module_name, f"registration failed: {reason}")
         info = PluginInfo(name, version, module_name, "loaded")
         self.plugins.append(info)
         return info

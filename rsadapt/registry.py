@@ -90,7 +90,8 @@ class ModelRegistry:
             raise RegistryError(f"plugin {plugin}: invalid architecture name {name!r} (no '.' or ':')")
         if name in self._entries:
             other = self._entries[name].plugin
-            raise RegistryError(f"model {name!r} registered twice: by plugin {other!r} and by plugin {plugin!r}")
+            raise RegistryError(f"model {name!r} registered twice: by plugin {other!r} and by plugin {plugin!r} "
+                                f"(plugin {other!r}, registered first, keeps it)")
         if capabilities is None:
             capabilities = Capabilities()
         if not isinstance(capabilities, Capabilities):
@@ -131,7 +132,8 @@ class DatasetRegistry:
             raise RegistryError(f"plugin {plugin}: invalid dataset kind {kind!r}")
         if kind in self._entries:
             raise RegistryError(f"dataset kind {kind!r} registered twice: by plugin "
-                                f"{self._entries[kind].plugin!r} and by plugin {plugin!r}")
+                                f"{self._entries[kind].plugin!r} and by plugin {plugin!r} (plugin "
+                                f"{self._entries[kind].plugin!r}, registered first, keeps it)")
         entry = DatasetEntry(kind, opener, plugin, description)
         self._entries[kind] = entry
         return entry

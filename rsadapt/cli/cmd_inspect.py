@@ -79,6 +79,8 @@ def run(args) -> int:
     for g in report["per_domain"]:
         rng = f"[{g['disp_min']:.1f}, {g['disp_max']:.1f}]" if "disp_min" in g else "-"
         print(f"  {g['city']:<14} {g['sensor']:<12} samples={g['samples']:<4} valid={g['valid_fraction']:.3f} disp={rng}")
+    import sys
+
     for w in report["warnings"]:
-        print(f"warning: {w}")
+        print(f"rsadapt: warning: {w}", file=sys.stderr)
     return 0

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
 from .. import __version__
@@ -37,9 +38,47 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Library warnings (torch UserWarnings, plugin failures...) as one ``rsadapt: warning:`` line."""
+    text = _one_line(message)
+    if not text.startswith("rsadapt: "):
+        text = f"rsadapt: warning: {text}"
+    print(text, file=sys.stderr if file is None else file)
+
+
+class _WarningLines(logging.Handler):
+    """Library log records (tifffile's) as ``rsadapt: warning:`` lines."""
+
+    def __init__(self) -> None:
+        super().__init__(level=logging.WARNING)
+
+    def emit(self, record) -> None:
+        try:
+            print(f"rsadapt: warning: {record.name}: {_one_line(record.getMessage())}", file=sys.stderr)
+        except Exception:  # noqa: BLE001 - a log line must never break a command
+            pass
+
+
+def _route_library_warnings() -> None:
+    import warnings
+
+    warnings.showwarning = _show_warning
+    for name in ("tifffile",):
+        logger = logging.getLogger(name)
+        if not any(isinstance(h, _WarningLines) for h in logger.handlers):
+            logger.addHandler(_WarningLines())
+        logger.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
+    if not debug:
+        _route_library_warnings()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -34,12 +34,18 @@ def run(args) -> int:
             print(f"{key:<28} {types:<12} {json.dumps(default):<14} {doc}")
         return 0
     if args.config:
-        user = load_config_file(args.config)
+        source = args.config
     elif args.resume and args.out and os.path.exists(os.path.join(args.out, "config.json")):
-        user = load_config_file(os.path.join(args.out, "config.json"))
+        source = os.path.join(args.out, "config.json")
     else:
         raise RsadaptError("train: --config CONFIG.json is required (or --resume with an existing --out RUN_DIR)")
-    resolved = resolve_config(user, args.overrides)
+    user = load_config_file(source)
+    try:
+        resolved = resolve_config(user, args.overrides)
+    except RsadaptError as exc:
+        if args.config:
+            raise
+        raise RsadaptError(f"{source}: {exc}") from None  # the run's saved config: name the file
     if args.print_config:
         print(json.dumps(resolved, indent=2))
         return 0

@@ -5,12 +5,19 @@
 position inside the epoch, the optimiser's groups and scalar state, the schedule, the numpy / python
 RNG states, the early-stop state and the evaluation history. Both are written atomically (temp file +
 rename) and the JSON last, so a checkpoint whose JSON exists is complete.
+
+The JSON also stores the size and sha256 of the tensor file (``tensors_size``, ``tensors_sha256``) and
+the sha256 of its own content (``json_sha256``, over the canonical JSON of every other key); resuming
+verifies both, so a truncated or bit-flipped checkpoint is refused with a line naming the file instead
+of loading wrong weights. Checkpoints written before the checksums existed still load, with a warning.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import random
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -112,14 +119,61 @@ def save_checkpoint(run_dir: Path, *, model: torch.nn.Module, optimizer: torch.o
     tensors.update(opt_tensors)
     tensors.update(rng_tensors)
     weights_path, json_path = checkpoint_paths(run_dir, int(state["step"]))
-    atomic_write_bytes(weights_path, st_save(tensors))
+    blob = st_save(tensors)
+    atomic_write_bytes(weights_path, blob)
     payload = {"format": FORMAT_VERSION, **state, "optimizer": opt_info, "rng": rng_info,
-               "tensors": weights_path.name}
+               "tensors": weights_path.name, "tensors_size": len(blob),
+               "tensors_sha256": hashlib.sha256(blob).hexdigest()}
+    payload["json_sha256"] = _json_digest(payload)
     atomic_write_text(json_path, json.dumps(payload, allow_nan=True) + "\n")
     for old in list_checkpoints(run_dir)[:-keep_last]:
         for p in checkpoint_paths(run_dir, old):
             p.unlink(missing_ok=True)
+    _remove_stale_temps(weights_path.parent)
     return json_path
+
+
+def _json_digest(payload: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of ``payload`` without its own checksum (floats round-trip exactly)."""
+    body = {k: v for k, v in payload.items() if k != "json_sha256"}
+    body = json.loads(json.dumps(body, allow_nan=True))  # as it reads back: tuples as lists, int keys as text
+    return hashlib.sha256(json.dumps(body, sort_keys=True, allow_nan=True).encode("utf-8")).hexdigest()
+
+
+def _remove_stale_temps(folder: Path) -> None:
+    """Temp files a killed run left behind (``.step_*.tmp``); only the writing process calls this, after
+    its own temp files were renamed."""
+    for p in Path(folder).glob(".step_*.tmp"):
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
+def verify_checkpoint(run_dir: Path, step: int) -> tuple[dict[str, Any], bytes]:
+    """``(JSON state, tensor bytes)`` of one checkpoint after checking both against their checksums."""
+    weights_path, json_path = checkpoint_paths(run_dir, step)
+    try:
+        info = json.loads(json_path.read_text())
+        blob = weights_path.read_bytes()
+    except (OSError, ValueError) as exc:
+        raise RsadaptError(f"{json_path}: unreadable checkpoint: {' '.join(str(exc).split())}") from None
+    if not isinstance(info, dict):
+        raise RsadaptError(f"{json_path}: unreadable checkpoint: not a JSON object")
+    if "tensors_sha256" not in info:
+        print(f"rsadapt: warning: {json_path}: checkpoint without checksums (written by an older rsadapt); "
+              f"loading it unverified", file=sys.stderr)
+        return info, blob
+    if "json_sha256" in info and _json_digest(info) != info["json_sha256"]:
+        raise RsadaptError(f"{json_path}: damaged checkpoint: its content does not match its checksum "
+                           f"(modified or corrupted)")
+    if len(blob) != info.get("tensors_size", len(blob)):
+        raise RsadaptError(f"{weights_path}: damaged checkpoint: {len(blob)} bytes, {info['tensors_size']} were "
+                           f"written (truncated?)")
+    if hashlib.sha256(blob).hexdigest() != info["tensors_sha256"]:
+        raise RsadaptError(f"{weights_path}: damaged checkpoint: sha256 does not match the one recorded in "
+                           f"{json_path.name} (corrupted)")
+    return info, blob
 
 
 def list_checkpoints(run_dir: Path) -> list[int]:
@@ -145,10 +199,15 @@ def load_checkpoint(run_dir: Path, *, model: torch.nn.Module, optimizer: torch.o
     step = steps[-1] if step is None else step
     weights_path, json_path = checkpoint_paths(run_dir, step)
     try:
-        info = json.loads(json_path.read_text())
-        tensors = st_load(weights_path.read_bytes())
-    except (OSError, ValueError) as exc:
-        raise RsadaptError(f"{json_path}: unreadable checkpoint: {exc}") from None
+        info, blob = verify_checkpoint(run_dir, step)
+    except RsadaptError as exc:
+        older = [s for s in steps if s < step]
+        hint = (f"; move it away to resume from step {older[-1]}" if older else "")
+        raise RsadaptError(f"{exc}{hint}") from None
+    try:
+        tensors = st_load(blob)
+    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error type on a damaged header
+        raise RsadaptError(f"{weights_path}: unreadable checkpoint: {' '.join(str(exc).split())}") from None
     if info.get("format") != FORMAT_VERSION:
         raise RsadaptError(f"{json_path}: checkpoint format {info.get('format')!r}, expected {FORMAT_VERSION}")
     weights = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 from typing import Any
 
 from ..errors import RsadaptError
@@ -140,7 +141,22 @@ def _type_ok(value: Any, types: tuple) -> bool:
     return isinstance(value, types)
 
 
+def _non_finite(value: Any, key: str) -> tuple[str, float] | None:
+    """``(dotted key, value)`` of the first NaN / ±Infinity inside ``value`` (lists and objects walked)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return key, value
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for k, v in items:
+        found = _non_finite(v, f"{key}.{k}" if isinstance(value, dict) else f"{key}[{k}]")
+        if found:
+            return found
+    return None
+
+
 def _check_leaf(key: str, value: Any, spec: tuple) -> Any:
+    bad = _non_finite(value, key)
+    if bad:  # JSON files and --set accept NaN / Infinity; no config value may be one
+        raise RsadaptError(f"config: {bad[0]} must be a finite number, got {json.dumps(bad[1], allow_nan=True)}")
     types = spec[0] if isinstance(spec[0], tuple) else (spec[0],)
     if not _type_ok(value, types):
         names = " or ".join("null" if t is NoneType else t.__name__ for t in types)
@@ -283,13 +299,15 @@ def load_config_file(path) -> dict:
 
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise RsadaptError(f"{path}: cannot read config: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise RsadaptError(f"{path}: not a JSON text file (invalid UTF-8 at byte {exc.start})") from None
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise RsadaptError(f"{path}: invalid JSON: {exc}") from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise RsadaptError(f"{path}: invalid JSON: {' '.join(str(exc).split())[:200]}") from None
     if not isinstance(data, dict):
         raise RsadaptError(f"{path}: a config must be a JSON object")
     return data

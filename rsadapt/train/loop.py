@@ -72,8 +72,15 @@ def _prepare_run_dir(run_dir: Path, resolved: dict, *, resume: bool, ctx: DistCo
     if resume:
         if not config_path.exists():
             raise RsadaptError(f"{run_dir}: no config.json to resume (start the run without --resume)")
-        saved = json.loads(config_path.read_text())
-        if config_hash(saved) != config_hash(resolved):
+        from .config import load_config_file
+
+        saved = load_config_file(config_path)
+        try:
+            saved_hash = config_hash(saved)
+        except (TypeError, ValueError):  # NaN / Infinity in a hand-edited file
+            raise RsadaptError(f"{config_path}: the saved config holds a non-finite number; it cannot be "
+                               f"the config of this run") from None
+        if saved_hash != config_hash(resolved):
             changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
             raise RsadaptError(f"{config_path}: --resume with a different config (changed: {', '.join(changed)})")
     elif list_checkpoints(run_dir):
@@ -104,12 +111,33 @@ def run_training(config: dict, out_dir, *, resume: bool = False, quiet: bool = F
     ctx = setup_distributed(device)
     if ctx.enabled and device.type == "cuda":
         device = torch.device("cuda", ctx.local_rank)
+    created_dir = not run_dir.exists()
+    fresh_config = not (run_dir / "config.json").exists()
+    prepared = False
     try:
         _prepare_run_dir(run_dir, resolved, resume=resume, ctx=ctx)
+        prepared = True
         return _Trainer(resolved, run_dir, ctx, device, quiet=quiet or resolved["log"]["quiet"], model=model,
                         train_set=train_set, val_set=val_set, loss_fn=loss_fn, ce_fn=ce_fn).run(resume)
+    except Exception:
+        if prepared and not resume and fresh_config and ctx.is_main:
+            _undo_fresh_run_dir(run_dir, created_dir)
+        raise
     finally:
         ctx.close()
+
+
+def _undo_fresh_run_dir(run_dir: Path, created_dir: bool) -> None:
+    """A new run that failed before its first checkpoint leaves no config.json behind (nor the folder
+    when this run created it and nothing else is in it)."""
+    if list_checkpoints(run_dir):
+        return
+    (run_dir / "config.json").unlink(missing_ok=True)
+    if created_dir:
+        try:
+            run_dir.rmdir()
+        except OSError:
+            pass
 
 
 class _Trainer:

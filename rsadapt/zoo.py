@@ -17,7 +17,7 @@ import torch
 
 from .card import ModelCard, Training, Weights
 from .errors import RsadaptError
-from .utils import atomic_write_bytes, sha256_file
+from .utils import sha256_file
 
 CARD_FILE = "card.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -38,10 +38,25 @@ def search_path() -> list[Path]:
     return dirs
 
 
+_warned_missing: set[str] = set()
+
+
+def _warn_missing_zoo_dir(root: Path) -> None:
+    if str(root) in _warned_missing:
+        return
+    _warned_missing.add(str(root))
+    import sys
+
+    what = "not a folder" if root.exists() else "does not exist"
+    print(f"rsadapt: warning: ${ZOO_PATH_ENV} entry {root} {what}; it is skipped", file=sys.stderr)
+
+
 def _tag_dirs() -> dict[str, Path]:
     found: dict[str, Path] = {}
-    for root in search_path():
+    for i, root in enumerate(search_path()):
         if not root.is_dir():
+            if i > 0:
+                _warn_missing_zoo_dir(root)
             continue
         for child in sorted(root.iterdir()):
             if "." in child.name and (child / CARD_FILE).is_file():
@@ -197,8 +212,13 @@ def save_pretrained(model, directory: str | Path, *, tag: str | None = None, tra
 
     card.weights = Weights(file=WEIGHTS_FILE, sha256=hashlib.sha256(blob).hexdigest(), size=len(blob), dtype=dtype)
     ModelCard.from_dict(card.to_dict(), where=f"{directory / CARD_FILE}")  # never write an invalid card
-    atomic_write_bytes(directory / WEIGHTS_FILE, blob)
-    card.save(directory / CARD_FILE)
+    from .utils import OutputSet, ensure_folder
+
+    ensure_folder(directory, "model")
+    with OutputSet() as outputs:  # weights and card replace an older pair together, or not at all
+        outputs.stage_bytes(directory / WEIGHTS_FILE, blob, "model weights")
+        outputs.stage_bytes(directory / CARD_FILE, card.to_json().encode("utf-8"), "model card")
+        outputs.commit()
     return directory
 
 

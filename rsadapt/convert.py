@@ -5,8 +5,9 @@ Pickles are read with ``torch.load(weights_only=True)`` only: a file that needs 
 unpickle is refused. Training scripts wrap the weights as ``{"model": sd}`` or ``{"state_dict": sd}``
 and DataParallel prefixes every key with ``module.``; both are undone. A 3-band first convolution is
 fitted to ``in_chans`` bands by the plugin's own load hook when it has one, else generically as timm's
-``adapt_input_conv`` does (sum for 1 band; repeat and rescale otherwise) on the first weight whose
-shape differs from the model's only on dim 1.
+``adapt_input_conv`` does (sum for 1 band; repeat and rescale otherwise) on the network's declared
+first conv (``network.first_conv``, else its first ≥ 3-dim weight) only; any other shape mismatch is
+an error naming the key.
 """
 from __future__ import annotations
 
@@ -64,36 +65,61 @@ def unwrap_state_dict(obj: Any, where: str) -> dict[str, torch.Tensor]:
     return tensors
 
 
-def fit_first_conv(state: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> str | None:
-    """Refit, in place, the first weight (in the model's order) that differs from the model only in
-    its input-channel count — the input conv of a network trained on another band count."""
-    for key, want in expected.items():
-        tensor = state.get(key)
-        if tensor is None or tensor.dim() < 3 or tensor.shape == want.shape:
+def first_conv_keys(network: torch.nn.Module) -> tuple[str, ...]:
+    """The input convolution weight(s) a band-count refit may touch: those the network declares in a
+    ``first_conv`` attribute (a key or a tuple of keys, as timm's pretrained configs name it), else the
+    first weight of ≥ 3 dims in the network's own order — never an inner layer."""
+    declared = getattr(network, "first_conv", None)
+    if isinstance(declared, str):
+        return (declared,)
+    if isinstance(declared, (tuple, list)) and declared and all(isinstance(k, str) for k in declared):
+        return tuple(declared)
+    first = next((k for k, v in network.state_dict().items() if v.dim() >= 3), None)
+    return (first,) if first is not None else ()
+
+
+def _refit_bands(tensor: torch.Tensor, dst: int) -> torch.Tensor:
+    src = tensor.shape[1]
+    weight = tensor.float()
+    if dst == 1:
+        weight = weight.sum(dim=1, keepdim=True)
+    else:  # repeat the source bands and rescale so the response to a flat image is unchanged
+        weight = weight.repeat(1, math.ceil(dst / src), *([1] * (tensor.dim() - 2)))[:, :dst] * (src / dst)
+    return weight.to(tensor.dtype)
+
+
+def fit_first_conv(state: dict[str, torch.Tensor], expected: dict[str, torch.Tensor], keys=None,
+                   where: str = "checkpoint") -> str | None:
+    """Refit, in place, the declared input conv (``keys``; default: the first ≥ 3-dim weight of
+    ``expected``) when it differs from the model only in its input-channel count — a network trained on
+    another band count. A first conv that differs otherwise is an error naming it; other layers are never
+    refitted (their mismatches are reported by the strict check that follows)."""
+    if keys is None:
+        keys = tuple(k for k, v in expected.items() if v.dim() >= 3)[:1]
+    fitted = None
+    for key in keys:
+        tensor, want = state.get(key), expected.get(key)
+        if tensor is None or want is None or tensor.shape == want.shape:
             continue
-        if tensor.shape[0] != want.shape[0] or tensor.shape[2:] != want.shape[2:]:
-            return None
-        src, dst = tensor.shape[1], want.shape[1]
-        weight = tensor.float()
-        if dst == 1:
-            weight = weight.sum(dim=1, keepdim=True)
-        else:  # repeat the source bands and rescale so the response to a flat image is unchanged
-            weight = weight.repeat(1, math.ceil(dst / src), *([1] * (tensor.dim() - 2)))[:, :dst] * (src / dst)
-        state[key] = weight.to(tensor.dtype)
-        return key
-    return None
+        if tensor.dim() != want.dim() or tensor.dim() < 3 or tensor.shape[0] != want.shape[0] \
+                or tensor.shape[2:] != want.shape[2:]:
+            raise RsadaptError(f"{where}: first conv {key} has shape {tuple(tensor.shape)}, the model's is "
+                               f"{tuple(want.shape)}: only its input-band count (dim 1) can be refitted")
+        state[key] = _refit_bands(tensor, want.shape[1])
+        fitted = fitted or key
+    return fitted
 
 
 def load_converted(network: torch.nn.Module, state: dict[str, torch.Tensor], where: str) -> str | None:
-    """Strict load; the plugin's own load hooks (band adaptation) get the first chance, then the
-    generic first-conv refit. Returns the refit key, if any."""
+    """Strict load; the plugin's own load hooks (band adaptation) get the first chance, then the refit
+    of the declared first conv only. Returns the refit key, if any."""
     try:
         network.load_state_dict(dict(state), strict=True)
         return None
     except RuntimeError:
         pass
     state = dict(state)
-    fitted = fit_first_conv(state, network.state_dict())
+    fitted = fit_first_conv(state, network.state_dict(), first_conv_keys(network), where)
     check_state_dict(network, state, where)
     network.load_state_dict(state, strict=True)
     return fitted

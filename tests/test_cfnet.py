@@ -75,16 +75,19 @@ def test_tiny_train_forward_backward_signed():
     left, right = _pair(b=2)
     out = model(left, right)
     assert len(out.multiscale) == 9 == len(LOSS_WEIGHTS)
-    assert [p.scale for p in out.multiscale] == [8] * 3 + [4] * 3 + [2] * 3
-    assert len({p.name for p in out.multiscale}) == 9
+    # all nine at full resolution, as the authors compute their loss
+    assert [p.scale for p in out.multiscale] == [1] * 9
+    assert [p.name for p in out.multiscale] == [f"{s}.{o}" for s in ("fused", "cascade4", "cascade2")
+                                                for o in ("pre", "hg1", "hg2")]
     assert out.disparity.shape == (2, 1, 64, 128)
     lo, hi = model.fused_range
     assert (lo, hi) == (-32, 32)
     for p in out.multiscale:
-        assert p.disparity.shape == (2, 1, 64 // p.scale, 128 // p.scale)
+        assert p.disparity.shape == (2, 1, 64, 128)
         assert torch.isfinite(p.disparity).all()
-        bound = (lo, hi) if p.scale == 8 else SIGNED  # the cascade clamps to the requested range
-        assert p.disparity.min() >= bound[0] and p.disparity.max() < bound[1]
+        # fused: an expectation over the grid; cascade: clamped at dmin below, loosely above (as the authors)
+        bound = (lo, hi) if p.name.startswith("fused") else (SIGNED[0], SIGNED[0] + 2 * (SIGNED[1] - SIGNED[0]))
+        assert p.disparity.min() >= bound[0] and p.disparity.max() < bound[1], p.name
     sum(w * p.disparity.abs().mean() for w, p in zip(LOSS_WEIGHTS, out.multiscale)).backward()
     for name, param in model.named_parameters():
         structurally_idle = name.startswith(UNUSED) or name in RANGE_PARAMS  # integer samples cut the graph
@@ -108,7 +111,7 @@ def test_eval_fields_and_odd_sizes():
         out = model(*_pair(h=70, w=130))
     assert out.disparity.shape == (1, 1, 70, 130) and out.multiscale == []
     assert out.extras["uncertainty"].shape == (1, 1, 70, 130) and (out.extras["uncertainty"] >= 0).all()
-    assert out.disparity.min() >= SIGNED[0] and out.disparity.max() < SIGNED[1]
+    assert out.disparity.min() >= SIGNED[0] and out.disparity.max() < SIGNED[0] + 2 * (SIGNED[1] - SIGNED[0])
 
 
 def test_bad_inputs_raise():
@@ -136,6 +139,54 @@ def test_one_band_from_three_band_weights():
     assert (d_gray - d_rgb).abs().median() < 1e-3
 
 
+def test_pyramid_pooling_kernels_as_the_authors():
+    from rsadapt_cfnet.blocks import pool_kernels
+
+    # 1/32 map of a 256² input: pool sizes linspace(2, 8, 4) → 2, 4, 6, 8 → kernels 8 // size, reversed
+    assert pool_kernels(8, 8) == [(1, 1), (1, 1), (2, 2), (4, 4)]
+    assert pool_kernels(8, 16) == [(1, 2), (1, 2), (2, 4), (4, 8)]
+    assert pool_kernels(1, 4) == [(1, 4), (1, 4), (1, 4), (1, 2)]  # thinner than the original allows
+
+
+def test_cascade_clamp_modes():
+    from rsadapt_cfnet.model import stage_clamp
+
+    assert stage_clamp((0, 192), 4) == (0, 192) and stage_clamp((0, 192), 2) == (0, 192)  # authors: [0, maxdisp]
+    assert stage_clamp((-24, 8), 4) == (-6, 26)
+    assert stage_clamp((-24, 8), 4, "range") == (-6, 1)
+    with pytest.raises(RsadaptError, match="range_clamp='tight' not one of authors, range"):
+        cfnet_tiny(disp_range=SIGNED, range_clamp="tight")
+    model = cfnet_tiny(disp_range=SIGNED, range_clamp="range").eval()
+    with torch.inference_mode():
+        disp = model(*_pair()).disparity
+    assert disp.min() >= SIGNED[0] and disp.max() <= SIGNED[1] - 2  # inside [dmin, dmax − 1 px at 1/2]
+
+
+def test_training_outputs_are_full_resolution_softmax_of_upsampled_costs():
+    logits = torch.randn(1, 1, 4, 3, 5)
+    got = cost.regress_full_resolution(logits, first=-2, scale=8, size=(24, 40))
+    up = F.interpolate(logits, (32, 24, 40), mode="trilinear", align_corners=True)[:, 0]
+    values = torch.arange(-16, 16, dtype=torch.float32).view(1, -1, 1, 1)
+    assert torch.allclose(got, (up.softmax(1) * values).sum(1, keepdim=True), atol=1e-5)
+    assert got.shape == (1, 1, 24, 40) and got.min() >= -16 and got.max() < 16
+
+
+def test_supervised_loss_compares_all_nine_outputs_at_full_resolution():
+    from rsadapt.losses import build_loss
+
+    torch.manual_seed(0)
+    model = cfnet_tiny(disp_range=SIGNED).train()
+    left, right = _pair(b=2)
+    gt = torch.full((2, 1, 64, 128), -3.0)
+    gt[0, :, :8] = 40.0  # outside [dmin, dmax): ignored, as the authors' mask
+    result = build_loss("supervised", arch="cfnet_tiny")(model, {"left": left, "right": right, "disp": gt})
+    preds = result.output.multiscale
+    keep = gt < SIGNED[1]
+    want = sum(w * F.smooth_l1_loss(p.disparity[keep], gt[keep]) for w, p in zip(LOSS_WEIGHTS, preds))
+    assert len(preds) == 9 and float(result.total.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+    assert float(result.total.detach()) > 0.1
+
+
 def _us3d_strip(height=32, width=136):
     tiles = sorted((SHARED / "data" / "us3d-jax" / "left").glob("*.tif"))
     if not tiles:
@@ -157,7 +208,7 @@ def test_known_negative_shift_is_learned():
     right = torch.stack([strip[:, :, :128] for _ in shifts])
     target = torch.tensor(shifts, dtype=torch.float32).view(2, 1, 1, 1)
     torch.manual_seed(0)
-    model = cfnet_tiny(disp_range=SIGNED)
+    model = cfnet_tiny(disp_range=SIGNED, range_clamp="range")  # searches inside the range: fewer steps
     optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
     for _ in range(60):
         out = model(left, right)

@@ -119,6 +119,42 @@ def test_generic_first_conv_refit_for_plugins_without_a_hook(tmp_path):
                               atol=1e-5)
 
 
+def _register_testconv():
+    from rsadapt.plugins import get_host
+
+    if "testconv" not in get_host().models:
+        get_host().models.register("testconv", lambda disp_range, in_chans, **kw: ConvMatcher(disp_range, in_chans),
+                                   capabilities=rsadapt.Capabilities(signed_range=False), plugin="tests")
+
+
+@pytest.mark.parametrize("key, shape, message", [
+    # an inner layer that differs only in its input channels: never refitted as if it were the input conv
+    ("head.weight", (4, 2, 3, 3), "head.weight (4, 2, 3, 3) vs model (4, 4, 3, 3)"),
+    # the input conv itself, wrong in more than its band count
+    ("stem.weight", (5, 3, 3, 3), "first conv stem.weight has shape (5, 3, 3, 3), the model's is (4, 1, 3, 3)"),
+])
+def test_only_the_first_conv_is_refitted(tmp_path, capsys, key, shape, message):
+    _register_testconv()
+    state = rsadapt.create_model("testconv", disp_range=(0, 8), in_chans=3).state_dict()
+    state[key] = torch.ones(shape)
+    torch.save({"model": state}, tmp_path / "bad.pth")
+    code = main(["convert", "testconv", "--src", str(tmp_path / "bad.pth"), "--disp-range", "0", "8",
+                 "--normalization", "image", "--in-chans", "1", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err, err
+    assert err.startswith("rsadapt: error:") and err.count("\n") == 1 and not (tmp_path / "o").exists()
+
+
+def test_declared_first_conv_is_the_refit_target():
+    from rsadapt.convert import first_conv_keys
+
+    assert first_conv_keys(rsadapt.create_model("cfnet_tiny", disp_range=(0, 64))) == (
+        "feature_extraction.firstconv.0.0.weight",)
+    assert first_conv_keys(rsadapt.create_model("pasmnet_tiny", disp_range=(0, 64))) == ("hourglass.E0.body.0.0.weight",)
+    _register_testconv()  # undeclared: the first ≥ 3-dim weight in the network's order
+    assert first_conv_keys(rsadapt.create_model("testconv", disp_range=(0, 8), in_chans=3)) == ("stem.weight",)
+
+
 def test_pickle_needing_code_is_refused(tmp_path):
     torch.save({"model": NeedsCode()}, tmp_path / "evil.pth")
     with pytest.raises(RsadaptError, match="refused: the checkpoint needs arbitrary code") as info:

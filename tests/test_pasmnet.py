@@ -60,11 +60,12 @@ def test_bad_ranges_and_inputs_raise(bad):
 
 
 def test_stage_band_definition():
-    # [floor(dmin/s), ceil((dmax-1)/s) + 1): exact at s=1, rounded outward elsewhere
+    # [ceil(dmin/s), ceil(dmax/s)): the stage candidates whose full-resolution value is in the range
     assert stage_band((-12, 8), 1) == (-12, 8)
-    assert stage_band((-12, 8), 4) == (-3, 3)
-    assert stage_band((-12, 8), 16) == (-1, 2)
-    assert stage_band((0, 192), 4) == (0, 49)
+    assert stage_band((-12, 8), 4) == (-3, 2)
+    assert stage_band((-12, 8), 16) == (0, 1)
+    assert stage_band((0, 192), 4) == (0, 48)  # the authors' max_disp // 4
+    assert stage_band((1, 10), 16) == (0, 1)   # narrower than a stage pixel: the candidate below it
     assert stage_band(None, 4) is None
     mask = band_mask(10, (-3, 3), torch.device("cpu"))
     x, xr = torch.meshgrid(torch.arange(10), torch.arange(10), indexing="ij")
@@ -157,11 +158,35 @@ def test_one_band_model_from_three_band_weights():
         load_state_dict_adapting(gray, {"foo": w})
 
 
+def _naive_sweeps(disp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The original's partial-convolution fill, pixel by pixel: a left-to-right sweep, then right to
+    left, each newly reached pixel taking its neighbour's value / (1 + 1e-4)."""
+    out, ok = disp.clone() * valid, valid.clone() > 0.5
+    for step in (-1, 1):  # source on the left, then on the right
+        changed = True
+        while changed:
+            reached = ok.clone()
+            for x in range(disp.shape[-1]):
+                src = x + step
+                if 0 <= src < disp.shape[-1]:
+                    new = ~ok[..., x] & ok[..., src]
+                    out[..., x] = torch.where(new, out[..., src] / (1.0 + 1e-4), out[..., x])
+                    reached[..., x] |= new
+            changed = bool((reached != ok).any())
+            ok = reached
+    return torch.where(valid > 0.5, disp, out)
+
+
 def test_fill_invalid_matches_row_sweeps():
     disp = torch.tensor([[[[1., 2., 3., 4., 5., 6.], [1., 2., 3., 4., 5., 6.], [7., 7., 7., 7., 7., 7.]]]])
     valid = torch.tensor([[[[0., 1., 0., 0., 1., 0.], [0., 0., 0., 0., 0., 1.], [0., 0., 0., 0., 0., 0.]]]])
-    expected = torch.tensor([[[[2., 2., 2., 2., 5., 5.], [6., 6., 6., 6., 6., 6.], [0., 0., 0., 0., 0., 0.]]]])
-    assert torch.equal(fill_invalid(disp, valid), expected)
+    d = 1.0 + 1e-4
+    expected = torch.tensor([[[[2 / d, 2., 2 / d, 2 / d ** 2, 5., 5 / d], [6 / d ** k for k in (5, 4, 3, 2, 1, 0)],
+                               [0., 0., 0., 0., 0., 0.]]]])
+    assert torch.allclose(fill_invalid(disp, valid), expected, rtol=1e-6, atol=0)
+    g = torch.Generator().manual_seed(3)
+    disp, valid = torch.rand(2, 1, 5, 40, generator=g) * 50, (torch.rand(2, 1, 5, 40, generator=g) > 0.7).float()
+    assert torch.allclose(fill_invalid(disp, valid), _naive_sweeps(disp, valid), rtol=1e-5, atol=0)
 
 
 def _naive_closing(mask: torch.Tensor, radius: int = 3) -> torch.Tensor:

@@ -95,13 +95,14 @@ class BasicBlock(nn.Module):
         return out + (self.downsample(x) if self.downsample is not None else x)
 
 
-class ConvBNLeaky(nn.Module):
-    """1×1 conv + BN + LeakyReLU(0.1): one pyramid-pooling path (HSM / ICNet lineage)."""
+class ConvBNMish(nn.Module):
+    """1×1 conv + BN + Mish: one pyramid-pooling path (the authors' ``conv2DBatchNormRelu``, whose
+    activation is Mish despite the name)."""
 
     def __init__(self, channels: int) -> None:
         super().__init__()
         self.cbr_unit = nn.Sequential(nn.Conv2d(channels, channels, 1, 1, 0, bias=False), nn.BatchNorm2d(channels),
-                                      nn.LeakyReLU(0.1, inplace=True))
+                                      nn.Mish(inplace=True))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv, bn, act = self.cbr_unit
@@ -114,24 +115,30 @@ class ConvBNLeaky(nn.Module):
         return act(y)
 
 
+def pool_kernels(h: int, w: int, levels: int = 4) -> list[tuple[int, int]]:
+    """Average-pooling kernels (= strides) of the paths as CFNet derives them: pool sizes
+    ``linspace(2, min(h, w), levels)`` cast to int, kernel ``int(h / size) × int(w / size)``, the list
+    reversed (smallest kernel first).
+    Kernels are clamped at 1 so maps thinner than 2 px (where the original fails) still work."""
+    sizes = np.linspace(2, min(h, w), levels, dtype=int)
+    return [(max(int(h / s), 1), max(int(w / s), 1)) for s in sizes][::-1]
+
+
 class PyramidPooling(nn.Module):
-    """Four average-pooling paths summed onto the input (ICNet 'sum' fusion), kernel sizes from the map size."""
+    """Four average-pooling paths summed onto the input with weight 1/4 each (ICNet's 'sum' fusion),
+    then Mish of the halved sum."""
 
     def __init__(self, channels: int, levels: int = 4) -> None:
         super().__init__()
-        self.path_module_list = nn.ModuleList([ConvBNLeaky(channels) for _ in range(levels)])
+        self.path_module_list = nn.ModuleList([ConvBNMish(channels) for _ in range(levels)])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[2:]
-        levels = len(self.path_module_list)
-        # pool sizes 1 … min(h, w)//2 (coarsest path first); clamped at 1 so tiny maps still work
-        sizes = [max(int(p), 1) for p in np.linspace(1, max(min(h, w) // 2, 1), levels, dtype=int)][::-1]
         total = x
-        for size, path in zip(sizes, self.path_module_list):
-            kernel = (max(h // size, 1), max(w // size, 1))
+        for kernel, path in zip(pool_kernels(h, w, len(self.path_module_list)), self.path_module_list):
             pooled = path(F.avg_pool2d(x, kernel, stride=kernel))
             total = total + 0.25 * F.interpolate(pooled, size=(h, w), mode="bilinear", align_corners=False)
-        return F.relu(total / 2.0)
+        return F.mish(total / 2.0)
 
 
 def _upconv(in_ch: int, out_ch: int) -> nn.Sequential:
@@ -241,9 +248,10 @@ class HourglassUp(nn.Module):
         self.redir3 = conv_bn_3d(4 * ch, 4 * ch, 1, 1, 0)
 
     def forward(self, x: torch.Tensor, volume16: torch.Tensor, volume32: torch.Tensor) -> torch.Tensor:
-        down16 = self.combine1(torch.cat((F.mish(self.conv1(x)), volume16), 1))
+        # conv1 / conv3 are bare strided convs (no BN, no activation) before the merge, as the authors'
+        down16 = self.combine1(torch.cat((self.conv1(x), volume16), 1))
         conv2 = self.conv2(down16)
-        down32 = self.combine2(torch.cat((F.mish(self.conv3(conv2)), volume32), 1))
+        down32 = self.combine2(torch.cat((self.conv3(conv2), volume32), 1))
         conv4 = self.conv4(down32)
         conv8 = F.mish(self.conv8(conv4) + self.redir2(conv2))
         return F.mish(self.conv9(conv8) + self.redir1(x))

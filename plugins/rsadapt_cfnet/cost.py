@@ -106,6 +106,22 @@ def regress_grid(logits: torch.Tensor, first: int):
     return prob, disp, values.view(1, -1, 1, 1)
 
 
+def regress_full_resolution(logits: torch.Tensor, first: int, scale: int, size: tuple[int, int]) -> torch.Tensor:
+    """Training regression of a grid cost B×1×D×h×w at 1/``scale``: the cost is upsampled trilinearly
+    (align_corners) to D·scale candidates × ``size`` before the softmax, and the candidates are the
+    full-resolution values ``first·scale + k``; returns B×1×H×W in full-resolution px."""
+    count = logits.shape[2] * scale
+    up = F.interpolate(logits, (count, *size), mode="trilinear", align_corners=True).squeeze(1)
+    prob = F.softmax(up, dim=1)
+    values = torch.arange(first * scale, first * scale + count, device=up.device, dtype=up.dtype)
+    return (prob * values.view(1, -1, 1, 1)).sum(1, keepdim=True)
+
+
+def upsample_disparity(disp: torch.Tensor, scale: int, size: tuple[int, int]) -> torch.Tensor:
+    """A 1/``scale`` map (stage px) → ``size``, full-resolution px (bilinear, align_corners)."""
+    return F.interpolate(disp * scale, size, mode="bilinear", align_corners=True)
+
+
 def regress_samples(logits: torch.Tensor, samples: torch.Tensor):
     prob = F.softmax(logits, dim=1)
     return prob, (prob * samples).sum(1, keepdim=True)
@@ -118,18 +134,21 @@ def spread(prob: torch.Tensor, values: torch.Tensor, centre: torch.Tensor) -> to
 
 
 def search_range(lower: torch.Tensor, upper: torch.Tensor, min_width: float, lo: float, hi: float):
-    """Widen [lower, upper] symmetrically to at least ``min_width`` and clamp it to [lo, hi]."""
-    deficit = torch.clamp(min_width - (upper - lower), min=0) / 2.0
-    return (lower - deficit).clamp(lo, hi), (upper + deficit).clamp(lo, hi)
+    """Widen [lower, upper] symmetrically to at least ``min_width`` and clamp it to [lo, hi]
+    (operations in the authors' order, so that the later floor / ceil round alike)."""
+    deficit = torch.clamp(min_width - upper + lower, min=0) / 2.0
+    return torch.clamp(lower - deficit, min=lo, max=hi), torch.clamp(upper + deficit, min=lo, max=hi)
 
 
 def uniform_samples(lower: torch.Tensor, upper: torch.Tensor, inner: int, integer: bool) -> torch.Tensor:
     """``inner`` evenly spaced samples strictly inside [lower, upper] plus both ends: B×(inner+2)×H×W.
 
-    ``integer`` reproduces the authors' cast to whole pixels (floor, which equals their truncation on
-    their non-negative ranges) and cuts the gradient to the range parameters, as theirs does.
+    ``integer`` reproduces the authors' whole-pixel samples: ``floor`` of the lower end, ``ceil`` of
+    the upper end, and the inner samples rounded down (their cast truncates, which is the same on their
+    non-negative ranges). It also cuts the gradient to the range parameters, as theirs does.
     """
     steps = torch.arange(1, inner + 1, device=lower.device, dtype=lower.dtype).view(1, -1, 1, 1)
     inside = lower + (upper - lower) / (inner + 1) * steps
-    samples = torch.cat((lower, inside, upper), 1)
-    return samples.detach().floor() if integer else samples
+    if not integer:
+        return torch.cat((lower, inside, upper), 1)
+    return torch.cat((lower.floor(), inside.floor(), upper.ceil()), 1).detach()

@@ -8,8 +8,16 @@ sampled per pixel and scored by two hourglasses each.
 
 Ranges: ``disp_range=(dmin, dmax)`` (full-resolution px, half-open) may be negative. The fused grid
 needs whole candidates at 1/32, so it covers ``disp_range`` rounded outward to multiples of 32
-(``self.fused_range``); the cascade clamps its ranges to the requested ``[dmin, dmax)`` itself, so
-final predictions stay inside it. ``disp_range=(0, 256)`` is the authors' ``maxdisp=256`` exactly.
+(``self.fused_range``). Each cascade stage clamps its search range as the authors do (see
+``stage_clamp``): at ``dmin`` below, loosely above, so a prediction near the top of the range may
+exceed ``dmax`` a little, as theirs may exceed ``maxdisp`` (``range_clamp="range"`` keeps it inside). ``disp_range=(0, D)`` with D a multiple of
+32 is the authors' ``maxdisp=D`` exactly (their first eval output is ``disparity``).
+
+Training outputs (``multiscale``, nine, in the order of ``LOSS_WEIGHTS``) are all at full resolution,
+as the authors compute their loss: the fused stage's two auxiliary costs are upsampled trilinearly
+(disparity axis included) before their softmax; every other output is regressed at its stage and
+upsampled bilinearly. (The authors scale their second cascade's middle output by 4 instead of 2 before
+upsampling — a slip in a training-only output; here every output is in full-resolution px.)
 """
 from __future__ import annotations
 
@@ -34,6 +42,7 @@ FIRST_CONV_KEY = "feature_extraction.firstconv.0.0.weight"
 STAGE_WEIGHTS = (0.5, 1.0, 2.0)
 OUTPUT_WEIGHTS = (0.5, 0.7, 1.0)
 LOSS_WEIGHTS = tuple(round(s * o, 4) for s in STAGE_WEIGHTS for o in OUTPUT_WEIGHTS)
+OUTPUT_NAMES = tuple(f"{stage}.{out}" for stage in ("fused", "cascade4", "cascade2") for out in ("pre", "hg1", "hg2"))
 
 
 @dataclass(frozen=True)
@@ -85,9 +94,26 @@ def fused_grid(disp_range: tuple[int, int]) -> tuple[int, int]:
     return (math.floor(dmin / RANGE_DIVISOR) * RANGE_DIVISOR, math.ceil(dmax / RANGE_DIVISOR) * RANGE_DIVISOR)
 
 
+RANGE_CLAMPS = ("authors", "range")
+
+
+def stage_clamp(disp_range: tuple[int, int], scale: int, mode: str = "authors") -> tuple[float, float]:
+    """Bounds (stage px) of a cascade stage's search range at 1/``scale``.
+
+    ``"authors"``: they clamp to ``[0, maxdisp]`` at every stage in that stage's own pixels — the low
+    end is the range's, the high end loose (the range's full-resolution width above the low end);
+    shifted to ``dmin`` here, so ``(0, D)`` clamps exactly as their ``maxdisp=D``. ``"range"``: both ends
+    at the requested half-open range, ``[dmin / scale, dmax / scale − 1]``, so predictions stay inside it
+    (narrower searches; converges faster on small signed ranges)."""
+    dmin, dmax = disp_range
+    if mode == "range":
+        return dmin / scale, dmax / scale - 1
+    return dmin / scale, dmin / scale + (dmax - dmin)
+
+
 class CFNet(nn.Module):
     def __init__(self, disp_range=(0, 256), in_chans: int = 3, config: CFNetConfig | None = None,
-                 differentiable_range: bool = False) -> None:
+                 differentiable_range: bool = False, range_clamp: str = "authors") -> None:
         super().__init__()
         config = config or CFNetConfig()
         config.validate()
@@ -96,8 +122,12 @@ class CFNet(nn.Module):
         self.disp_range = check_disp_range(disp_range, "cfnet disp_range")
         self.fused_range = fused_grid(self.disp_range)
         self.in_chans = in_chans
+        self.first_conv = FIRST_CONV_KEY  # the one weight `rsadapt convert` may refit to another band count
         self.config = config
         self.differentiable_range = bool(differentiable_range)
+        if range_clamp not in RANGE_CLAMPS:
+            raise RsadaptError(f"cfnet: range_clamp={range_clamp!r} not one of {', '.join(RANGE_CLAMPS)}")
+        self.range_clamp = range_clamp
         # The original casts cascade samples to integers, so s and ε receive no gradient there.
         self.nondifferentiable_parameters = () if self.differentiable_range else (
             "gamma_s3", "beta_s3", "gamma_s2", "beta_s2")
@@ -152,7 +182,7 @@ class CFNet(nn.Module):
         b = left.shape[0]
         return {k: v[:b] for k, v in both.items()}, {k: v[b:] for k, v in both.items()}
 
-    def _fused_stage(self, fl: dict, fr: dict, outputs: list):
+    def _fused_stage(self, fl: dict, fr: dict, size: tuple[int, int], outputs: list):
         c = self.config
         first8 = self.fused_range[0] // 8
         count8 = (self.fused_range[1] - self.fused_range[0]) // 8
@@ -167,22 +197,26 @@ class CFNet(nn.Module):
         refined = self.dres3(merged)
         prob, disp, values = cost.regress_grid(self.classif2(refined).squeeze(1), first8)
         if self.training:
+            # the two auxiliary costs are upsampled to full resolution (disparity axis included)
+            # before their softmax, as the authors train; the final one is regressed, then upsampled
             for head, volume in ((self.classif0, costs[0]), (self.classif1, merged)):
-                outputs.append(cost.regress_grid(head(volume).squeeze(1), first8)[1])
-            outputs.append(disp)
+                outputs.append(cost.regress_full_resolution(head(volume), first8, 8, size))
+            outputs.append(cost.upsample_disparity(disp, 8, size))
         return prob, disp, values
 
     def _next_range(self, prob, disp, values, gamma, beta, size, scale: int, inner: int):
         """Samples at the next (2× finer) level from d̂ ± ((s + 1)σ + ε) of this level."""
         centre = disp.detach()
-        half_width = (gamma + 1) * cost.spread(prob, values, centre) + beta
-        lower = F.interpolate((centre - half_width) * 2, size, mode="bilinear", align_corners=True)
-        upper = F.interpolate((centre + half_width) * 2, size, mode="bilinear", align_corners=True)
-        lo, hi = self.disp_range[0] / scale, self.disp_range[1] / scale - 1
+        sigma = cost.spread(prob, values, centre)
+        lower = centre - (gamma + 1) * sigma - beta  # the authors' operation order (see search_range)
+        upper = centre + (gamma + 1) * sigma + beta
+        lower = F.interpolate(lower * 2, size, mode="bilinear", align_corners=True)
+        upper = F.interpolate(upper * 2, size, mode="bilinear", align_corners=True)
+        lo, hi = stage_clamp(self.disp_range, scale, self.range_clamp)
         lower, upper = cost.search_range(lower, upper, inner + 1, lo, hi)
         return cost.uniform_samples(lower, upper, inner, integer=not self.differentiable_range)
 
-    def _cascade_stage(self, tag: str, level: int, groups: int, fl: dict, fr: dict, samples, outputs: list):
+    def _cascade_stage(self, tag: str, level: int, groups: int, fl: dict, fr: dict, samples, size, outputs: list):
         volume = cost.cascade_volume(fl, fr, level, samples, groups, bilinear=self.differentiable_range)
         x = getattr(self, f"confidence0_{tag}")(volume)
         cost0 = getattr(self, f"confidence1_{tag}")(x) + x
@@ -190,10 +224,11 @@ class CFNet(nn.Module):
         out = getattr(self, f"confidence3_{tag}")(mid)
         prob, disp = cost.regress_samples(getattr(self, f"confidence_classif1_{tag}")(out).squeeze(1), samples)
         if self.training:
+            scale = 2 ** (level - 1)
             for head, vol in (("classif0", cost0), ("classifmid", mid)):
                 logits = getattr(self, f"confidence_{head}_{tag}")(vol).squeeze(1)
-                outputs.append(cost.regress_samples(logits, samples)[1])
-            outputs.append(disp)
+                outputs.append(cost.upsample_disparity(cost.regress_samples(logits, samples)[1], scale, size))
+            outputs.append(cost.upsample_disparity(disp, scale, size))
         return prob, disp
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
@@ -206,25 +241,20 @@ class CFNet(nn.Module):
         fl, fr = self._features(left, right)
         c = self.config
         raw: list[torch.Tensor] = []
-        prob8, disp8, values8 = self._fused_stage(fl, fr, raw)
+        prob8, disp8, values8 = self._fused_stage(fl, fr, (hp, wp), raw)
         samples4 = self._next_range(prob8, disp8, values8, self.gamma_s3, self.beta_s3, (hp // 4, wp // 4), 4,
                                     c.samples4)
-        prob4, disp4 = self._cascade_stage("s3", 3, c.groups, fl, fr, samples4, raw)
+        prob4, disp4 = self._cascade_stage("s3", 3, c.groups, fl, fr, samples4, (hp, wp), raw)
         samples2 = self._next_range(prob4, disp4, samples4, self.gamma_s2, self.beta_s2, (hp // 2, wp // 2), 2,
                                     c.samples2)
-        prob2, disp2 = self._cascade_stage("s2", 2, c.groups // 2, fl, fr, samples2, raw)
+        prob2, disp2 = self._cascade_stage("s2", 2, c.groups // 2, fl, fr, samples2, (hp, wp), raw)
 
-        final = F.interpolate(disp2 * 2, (hp, wp), mode="bilinear", align_corners=True)[..., :h, :w]
-        sigma2 = cost.spread(prob2, samples2, disp2.detach()) * 2
-        extras = {"uncertainty": F.interpolate(sigma2, (hp, wp), mode="bilinear", align_corners=True)[..., :h, :w],
+        final = cost.upsample_disparity(disp2, 2, (hp, wp))[..., :h, :w]
+        sigma2 = cost.spread(prob2, samples2, disp2.detach())
+        extras = {"uncertainty": cost.upsample_disparity(sigma2, 2, (hp, wp))[..., :h, :w],
                   "fused_range": self.fused_range}
-        multiscale = []
-        if self.training:
-            stages = (("fused", 8, ("pre", "hg1", "hg2")), ("cascade4", 4, ("pre", "hg1", "hg2")),
-                      ("cascade2", 2, ("pre", "hg1", "hg2")))
-            names = [(f"{stage}.{out}", s) for stage, s, outs in stages for out in outs]
-            for (name, s), disp in zip(names, raw):
-                multiscale.append(ScalePrediction((disp * s)[..., :-(-h // s), :-(-w // s)], s, name))
+        # training: nine full-resolution predictions, coarse stage first (the authors' order and loss)
+        multiscale = [ScalePrediction(disp[..., :h, :w], 1, name) for name, disp in zip(OUTPUT_NAMES, raw)]
         return StereoOutput(final, multiscale, extras)
 
 
@@ -270,13 +300,15 @@ _CONFIG_KEYS = {f.name for f in fields(CFNetConfig)}
 
 def _build(width: float, disp_range, in_chans: int, kwargs: dict, **preset) -> CFNet:
     differentiable = kwargs.pop("differentiable_range", False)
+    range_clamp = kwargs.pop("range_clamp", "authors")
     width = kwargs.pop("width", width)
     unknown = set(kwargs) - _CONFIG_KEYS
     if unknown:
         raise RsadaptError(f"cfnet: unknown argument(s) {', '.join(sorted(unknown))}; known: width, "
-                           f"differentiable_range, {', '.join(sorted(_CONFIG_KEYS))}")
+                           f"differentiable_range, range_clamp, {', '.join(sorted(_CONFIG_KEYS))}")
     config = replace(CFNetConfig().scaled(width), **{**preset, **kwargs})
-    return CFNet(disp_range=disp_range, in_chans=in_chans, config=config, differentiable_range=differentiable)
+    return CFNet(disp_range=disp_range, in_chans=in_chans, config=config, differentiable_range=differentiable,
+                 range_clamp=range_clamp)
 
 
 def cfnet(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:

@@ -194,7 +194,7 @@ class Refinement(nn.Module):
     Output = (1 − conf)·up4(initial) + conf·residual_head, with conf = sigmoid(confidence head), as the
     authors fuse. Disparities enter divided by 2⁵ and leave multiplied by 2⁷ (2⁵ × the ×4 upsampling),
     so the result is in full-resolution pixels. The original clamps the head to ≥ 0 (d ≥ 0 only); here
-    it is clamped to the signed range ``clamp`` (full-resolution px) when one is given.
+    to ≥ ``clamp[0]`` (full-resolution dmin) when a range is given, and not at all without one.
     """
 
     def __init__(self, channels: tuple[int, ...]) -> None:
@@ -231,7 +231,7 @@ class Refinement(nn.Module):
         d5 = self.D5(F.interpolate(d4, scale_factor=2, mode="bilinear", align_corners=False))
         confidence = self.confidence(d5)
         residual = self.disp(d5)
-        if clamp is not None:
-            residual = residual.clamp(clamp[0] / 2 ** 7, clamp[1] / 2 ** 7)
+        if clamp is not None:  # below only, as the original's clamp at 0
+            residual = residual.clamp(min=clamp[0] / 2 ** 7)
         initial = F.interpolate(disp, scale_factor=4, mode="bilinear", align_corners=False)
         return (initial * (1 - confidence) + residual * confidence) * 2 ** 7, confidence

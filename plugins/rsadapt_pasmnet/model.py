@@ -39,9 +39,10 @@ Eval mode: ``disparity`` B×1×H×W (full-resolution px), ``multiscale`` empty, 
 ``"confidence"`` (B×1×H×W); only the 1/4 stage's attention is turned into a disparity.
 
 Differences from the original, all for signed satellite use: the attention band replaces the d ≥ 0
-triangle (per-stage band in ``attention.stage_band``); the refinement residual is clamped to
-[dmin, dmax] instead of ≥ 0; the connected-component clean-up of the validity masks is omitted (see
-``attention``); inputs of any size are padded to 16 (the original needs multiples of 32).
+triangle (per-stage band in ``attention.stage_band``; ``(0, D)``, D a multiple of 16, is its
+``max_disp=D`` and ``(0, W)`` its ``max_disp=0``); the refinement residual is clamped at ``dmin``
+instead of 0 (no upper clamp, as theirs); the connected-component clean-up of the validity masks is
+omitted (see ``attention``); inputs of any size are padded to 16 (the original needs multiples of 32).
 """
 from __future__ import annotations
 
@@ -79,15 +80,20 @@ def check_disp_range(disp_range) -> tuple[int, int] | None:
 class PASMNet(nn.Module):
     """Cascaded parallax-attention stereo network; see the module docstring for the outputs."""
 
-    def __init__(self, disp_range=None, in_chans: int = 3, channels: tuple[int, ...] = DEFAULT_CHANNELS) -> None:
+    def __init__(self, disp_range=None, in_chans: int = 3, channels: tuple[int, ...] = DEFAULT_CHANNELS,
+                 valid_closing: bool = True) -> None:
         super().__init__()
         if not isinstance(in_chans, int) or isinstance(in_chans, bool) or in_chans < 1:
             raise RsadaptError(f"pasmnet: in_chans must be a positive integer, got {in_chans!r}")
         channels = tuple(int(c) for c in channels)
         if len(channels) != 5 or min(channels) < 2:
             raise RsadaptError(f"pasmnet: channels must be 5 widths ≥ 2 (1/2 … 1/32), got {channels!r}")
+        if not isinstance(valid_closing, bool):
+            raise RsadaptError(f"pasmnet: valid_closing must be true or false, got {valid_closing!r}")
         self.disp_range = check_disp_range(disp_range)
+        self.valid_closing = valid_closing
         self.in_chans = in_chans
+        self.first_conv = FIRST_CONV_KEY  # the one weight `rsadapt convert` may refit to another band count
         self.channels = channels
         c0, c1, c2, c3, c4 = channels
         self.hourglass = Hourglass(channels, in_chans)
@@ -121,10 +127,10 @@ class PASMNet(nn.Module):
         bands = [stage_band(self.disp_range, s) for s in STAGE_SCALES]
         train = self.training
         if train:
-            stages = [stage_outputs(c, b, full=True) for c, b in zip(costs, bands)]
+            stages = [stage_outputs(c, b, full=True, closing=self.valid_closing) for c, b in zip(costs, bands)]
             disp_quarter = stages[-1][0]
         else:
-            disp_quarter = stage_outputs(costs[-1], bands[-1], full=False)
+            disp_quarter = stage_outputs(costs[-1], bands[-1], full=False, closing=self.valid_closing)
         disp, confidence = self.refine(fea_refine, disp_quarter, self.disp_range)
         disp, confidence = disp[..., :h, :w], confidence[..., :h, :w]
         if not train:
@@ -181,9 +187,10 @@ def load_state_dict_adapting(model: PASMNet, state_dict: Mapping[str, torch.Tens
 
 
 def _create(disp_range, in_chans, channels, **kwargs) -> PASMNet:
+    valid_closing = kwargs.pop("valid_closing", True)
     if kwargs:
-        raise RsadaptError(f"pasmnet: unknown argument(s) {', '.join(sorted(kwargs))}")
-    return PASMNet(disp_range=disp_range, in_chans=in_chans, channels=channels)
+        raise RsadaptError(f"pasmnet: unknown argument(s) {', '.join(sorted(kwargs))}; known: channels, valid_closing")
+    return PASMNet(disp_range=disp_range, in_chans=in_chans, channels=channels, valid_closing=valid_closing)
 
 
 def pasmnet(disp_range=None, in_chans: int = 3, **kwargs) -> PASMNet:

@@ -75,6 +75,12 @@ def run(args) -> int:
     if nodata is None:
         _warn_undeclared_nodata(args.gt, gt)
     metrics = compute_metrics(pred, gt, disp_range=disp_range)  # gt nodata already NaN
+    if not metrics["n_pixels"]:
+        import sys
+
+        where = " inside --disp-range" if disp_range else ""
+        print(f"rsadapt: warning: {args.gt}: no valid ground-truth pixel{where} (all nodata); the metrics are "
+              f"undefined (NaN)", file=sys.stderr)
     if args.json:
         doc = {"pred": str(args.pred), "gt": str(args.gt), "nodata": _json_safe(nodata),
                "disp_range": list(disp_range) if disp_range else None,

@@ -99,7 +99,11 @@ def run(args) -> int:
         existing_file(args.right)
         check_output(args.out, inputs=(args.left, args.right), what="--out")
         if args.right_out:
-            check_output(args.right_out, inputs=(args.left, args.right, args.out), what="--right-out")
+            import os
+
+            if os.path.abspath(args.right_out) == os.path.abspath(args.out):
+                raise RsadaptError(f"--right-out {args.right_out} is the same file as --out")
+            check_output(args.right_out, inputs=(args.left, args.right), what="--right-out")
     in_chans = args.in_chans
     if in_chans is None and args.left:
         in_chans = image_info(args.left).bands

@@ -31,6 +31,11 @@ def run(args) -> int:
     region, sensor = resolve_preset(args.region + (f"+{args.sensor}" if args.sensor else ""))
     if args.n < 1 or args.size < 32:
         raise RsadaptError(f"synth: --n must be ≥ 1 and --size ≥ 32 (got {args.n}, {args.size})")
+    from pathlib import Path
+
+    from ..utils import ensure_folder
+
+    ensure_folder(Path(args.out), "--out")  # a file or an unwritable place fails before any generation
     start = time.perf_counter()
     write_us3d(args.out, region=region, sensor=sensor, n=args.n, size=args.size, seed=args.seed,
                realism=Realism(args.gain, args.gamma, args.season, args.cars), msi=not args.no_msi)

@@ -60,16 +60,16 @@ def run(args) -> int:
         return 0
     if args.zoo_cmd == "verify":
         tags = args.tags or zoo.list_tags()
-        failures = 0
+        failed = []
         for tag in tags:
             try:
                 card = zoo.verify_dir(zoo.resolve(tag))
                 print(f"ok      {tag}  sha256 {card.weights.sha256[:16]}…  {card.weights.size} bytes")
             except RsadaptError as exc:
-                failures += 1
+                failed.append(tag)
                 print(f"FAILED  {tag}: {exc}")
-        if failures:
-            raise RsadaptError(f"zoo verify: {failures} of {len(tags)} models failed")
+        if failed:
+            raise RsadaptError(f"zoo verify: {len(failed)} of {len(tags)} models failed: {', '.join(failed)}")
         print(f"{len(tags)} model(s) verified")
         return 0
     if args.zoo_cmd == "publish":

@@ -3,6 +3,8 @@
 float32 stored bottom-up."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ..errors import RsadaptError
@@ -46,6 +48,10 @@ def read_pfm(path) -> np.ndarray:
     with open(p, "rb") as fh:
         height, width, channels, order = read_pfm_header(fh, p)
         count = height * width * channels
+        have = (os.fstat(fh.fileno()).st_size - fh.tell()) // 4
+        if have < count:  # checked before anything the size of the header's claim is allocated
+            raise RsadaptError(f"truncated PFM {p}: its header declares {width}x{height}x{channels} "
+                               f"({count} values) but the file holds {have}")
         data = np.frombuffer(fh.read(count * 4), dtype=f"{order}f4")
     if data.size != count:
         raise RsadaptError(f"truncated PFM {p}: {data.size} of {count} values")

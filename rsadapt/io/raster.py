@@ -12,7 +12,7 @@ import tifffile
 from ..errors import RsadaptError
 from ._common import TIFF_SUFFIXES, existing_file, suffix_of
 from .readers import read_image
-from .tiff import _one_line, check_tiff_sizes, hwc_order, to_hwc
+from .tiff import _one_line, check_tiff_sizes, hwc_order, tifffile_messages, to_hwc
 
 
 class Raster:
@@ -33,6 +33,10 @@ class Raster:
             self.dtype = self._whole.dtype
 
     def _open_tiff(self) -> None:
+        with tifffile_messages(self.path):
+            self._open_tiff_file()
+
+    def _open_tiff_file(self) -> None:
         try:
             self._tif = tifffile.TiffFile(self.path)
             series = self._tif.series[0]

@@ -100,10 +100,40 @@ def check_tiff_sizes(tif, path, *, whole: bool = True) -> None:
 
 
 @contextmanager
+def tifffile_messages(path):
+    """Hold tifffile's log lines while a file is read: dropped when the read fails (the error names the
+    problem), passed on as one-line warnings naming the file when it succeeds."""
+    import logging
+    import warnings
+
+    records: list[str] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record) -> None:
+            records.append(" ".join(record.getMessage().split()))
+
+    logger = logging.getLogger("tifffile")
+    saved = logger.handlers[:], logger.propagate
+    logger.handlers, logger.propagate = [_Collect(level=logging.WARNING)], False
+    try:
+        yield
+    finally:
+        logger.handlers, logger.propagate = saved
+    for message in dict.fromkeys(records):
+        warnings.warn(f"TIFF {path}: {message.replace(repr(tifffile.TiffFile), '')}", RuntimeWarning, stacklevel=3)
+
+
+@contextmanager
 def open_tiff(path, *, whole: bool = True):
     """``tifffile.TiffFile`` whose every failure (truncated, corrupt, not a TIFF, a header declaring more
     than the file holds) is an RsadaptError naming the file."""
     p = existing_file(path)
+    with tifffile_messages(p), _open_tiff(p, whole=whole) as tif:
+        yield tif
+
+
+@contextmanager
+def _open_tiff(p, *, whole: bool):
     try:
         tif = tifffile.TiffFile(p)
     except Exception as exc:  # tifffile raises TiffFileError, ValueError, struct.error, OSError...

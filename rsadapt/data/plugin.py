@@ -13,6 +13,8 @@ BUILTIN_KINDS = {
     "kitti": ("rsadapt.data.readers_classic:open_kitti", "KITTI 2012/2015 PNG disparities (d*256, 0 = none)"),
     "synth": ("rsadapt.data.synth.dataset:open_synth",
               "procedural satellite stereo: REGION[+SENSOR]|mixed[:N][:seed] (see `rsadapt synth`)"),
+    "realtex": ("rsadapt.data.realtex:open_realtex",
+                "real images warped by signed height fields, exact ground truth: PATH[:N][:seed]"),
 }
 
 

@@ -1,0 +1,207 @@
+"""Honest accuracy on the four shared US3D tiles, leave-one-tile-out.
+
+    python benchmarks/bench_accuracy.py [--data ../shared/data/us3d-jax] [--models PATTERN] [--threads 2]
+                                        [--no-sgbm] [--tta] [--vshift] [--json OUT]
+
+Protocol. Whatever learns from ground truth never sees the tile it is scored on:
+- SGBM's settings are chosen per scored tile on the other three tiles (a small grid, best image-mean EPE);
+- a zoo model trained without the shared tiles (its card's training data does not name them) is scored
+  as shipped ("zero-shot");
+- a recipe that learns from the shared tiles (real-texture pairs, LiDAR) is scored with its fold models
+  ``benchmarks/loto/<tag>/<TILE>/zero_shot``, each trained by ``benchmarks/run_loto.py`` with the scored tile
+  excluded from every source;
+- ``<TILE>/adapted`` is that model after ``rsadapt adapt`` on the scored tile's images alone (no label).
+
+Prints one table: image-mean and pixel-weighted EPE / D1 / bad-1 (D1 = error > 3 px, as US3D/WHU
+papers report; the KITTI variant adds "and > 5 %"), and the CPU time each model took to train
+(core-seconds, from the fold folders' ``timing.json``).
+"""
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import rsadapt  # noqa: E402
+from rsadapt import zoo  # noqa: E402
+from rsadapt.classic import sgbm  # noqa: E402
+from rsadapt.metrics import MetricAccumulator  # noqa: E402
+from rsadapt.tta import predict_with_tta  # noqa: E402
+
+LOTO_DIR = ROOT / "benchmarks" / "loto"
+SHARED_HINT = "us3d-jax"
+SGBM_GRID = [dict(block=b, p1=8, p2=p2, uniqueness=u, mode="hh", median=5)
+             for b in (5, 7, 9) for p2 in (32, 96) for u in (5, 15)]
+SGBM_RANGE = (-32, 32)
+
+
+def load_tiles(data: str):
+    ds = rsadapt.load_dataset(f"us3d:{data}")
+    return [ds[i] for i in range(len(ds))]
+
+
+def hwc(t: torch.Tensor) -> np.ndarray:
+    return t.numpy().transpose(1, 2, 0)
+
+
+def score(preds: dict[str, np.ndarray], tiles) -> dict:
+    acc = MetricAccumulator()
+    for s in tiles:
+        tid = s["meta"]["id"]
+        if tid in preds:
+            acc.update(preds[tid], s["disp"][0].numpy(), image_id=tid)
+    return acc.result()
+
+
+def sgbm_loto(tiles, log) -> tuple[dict[str, np.ndarray], dict]:
+    """Per scored tile: the grid setting with the best image-mean EPE on the other tiles."""
+    from rsadapt.metrics import compute_metrics
+
+    table = {}  # (setting index, tile) -> (pred, epe)
+    for k, params in enumerate(SGBM_GRID):
+        for s in tiles:
+            d, _ = sgbm(hwc(s["left"]), hwc(s["right"]), SGBM_RANGE, bit_depth=int(s["meta"]["bit_depth"]), **params)
+            table[k, s["meta"]["id"]] = (d, compute_metrics(d, s["disp"][0].numpy())["epe"])
+    preds, chosen = {}, {}
+    ids = [s["meta"]["id"] for s in tiles]
+    for tid in ids:
+        others = [o for o in ids if o != tid]
+        best = min(range(len(SGBM_GRID)), key=lambda k: np.mean([table[k, o][1] for o in others]))
+        preds[tid], chosen[tid] = table[best, tid][0], SGBM_GRID[best]
+        log(f"  sgbm for {tid}: {SGBM_GRID[best]} (chosen on the other tiles)")
+    return preds, chosen
+
+
+def trained_on_shared(card) -> bool:
+    data = " ".join(map(str, (card.training.data if card.training else []) or []))
+    return SHARED_HINT in data
+
+
+def predict_tiles(model, tiles, only=None, tta=()) -> dict[str, np.ndarray]:
+    out = {}
+    for s in tiles:
+        tid = s["meta"]["id"]
+        if only is not None and tid not in only:
+            continue
+        d = predict_with_tta(model, s["left"][None], s["right"][None], tta)
+        out[tid] = d[0, 0].numpy()
+    return out
+
+
+def timing(folder: Path) -> float | None:
+    f = folder / "timing.json"
+    if not f.is_file():
+        return None
+    return float(json.loads(f.read_text())["cpu_seconds"])
+
+
+def fold_models(tag: str, tiles, stage: str):
+    """{tile: model dir} of stored fold models for ``tag`` (all tiles or none)."""
+    dirs = {s["meta"]["id"]: LOTO_DIR / tag / s["meta"]["id"] / stage for s in tiles}
+    return dirs if all((d / "card.json").is_file() for d in dirs.values()) else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared/data/us3d-jax"))
+    ap.add_argument("--models", default="*", help="fnmatch pattern over zoo tags")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-sgbm", action="store_true")
+    ap.add_argument("--tta", action="store_true", help="also rows with vflip and lrfill test-time steps")
+    ap.add_argument("--vshift", action="store_true", help="also robustness to a vertical offset of the right view")
+    ap.add_argument("--json", help="write every row's metrics here")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if not Path(args.data).is_dir():
+        sys.exit(f"bench_accuracy: {args.data} is not there (the shared US3D tiles); nothing to measure")
+    tiles = load_tiles(args.data)
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    rows: list[tuple[str, dict, str]] = []
+
+    zero = {s["meta"]["id"]: np.zeros(s["disp"].shape[-2:], np.float32) for s in tiles}
+    rows.append(("zero prediction", score(zero, tiles), "-"))
+    if not args.no_sgbm:
+        t0 = time.process_time()
+        preds, _ = sgbm_loto(tiles, log)
+        rows.append((f"OpenCV SGBM {SGBM_RANGE}, LR check + fill (LOTO-tuned)", score(preds, tiles),
+                     f"tuning {time.process_time() - t0:.0f}"))
+
+    for tag in [t for t in zoo.list_tags() if fnmatch.fnmatchcase(t, args.models)]:
+        card = rsadapt.ModelCard.load(zoo.resolve(tag) / "card.json")
+        for stage in ("zero_shot", "adapted"):
+            folds = fold_models(tag, tiles, stage)
+            if folds is None and stage == "zero_shot":
+                if trained_on_shared(card):
+                    log(f"  {tag}: trained on the shared tiles and no fold models in {LOTO_DIR / tag}: not scored")
+                    break
+                log(f"  {tag}: zero-shot (shipped weights)")
+                model = zoo.load_model(tag, pretrained=True).eval()
+                rows.append((f"{tag} zero-shot", score(predict_tiles(model, tiles), tiles), "(synthetic only)"))
+                continue
+            if folds is None:
+                continue
+            preds, cpu = {}, []
+            for tid, folder in folds.items():
+                log(f"  {tag} {stage} fold {tid}")
+                model = zoo.load_model(folder, pretrained=True).eval()
+                preds.update(predict_tiles(model, tiles, only={tid}))
+                cpu.append(timing(folder))
+            cpu_txt = f"{np.mean(cpu):.0f}/fold" if all(c is not None for c in cpu) else "n/a"
+            label = f"{tag} {'LOTO zero-shot' if stage == 'zero_shot' else 'LOTO + rsadapt adapt'}"
+            rows.append((label, score(preds, tiles), cpu_txt))
+            if args.tta:
+                for steps in (("vflip",), ("lrfill",), ("vflip", "lrfill")):
+                    preds = {}
+                    for tid, folder in folds.items():
+                        model = zoo.load_model(folder, pretrained=True).eval()
+                        preds.update(predict_tiles(model, tiles, only={tid}, tta=steps))
+                    rows.append((f"{label} +{'+'.join(steps)}", score(preds, tiles), ""))
+
+    print(f"US3D JAX tiles: {len(tiles)} from {args.data}; leave-one-tile-out; threads={args.threads}")
+    print(f"{'method':<62} {'EPE':>6} {'D1%':>6} {'bad1%':>6} | {'EPE':>6} {'D1%':>6} {'bad1%':>6} | train CPU s")
+    print(f"{'':<62} {'image-mean':^20} | {'pixel-weighted':^20} |")
+    for name, res, cpu in rows:
+        im, px = res["image_mean"], res["pixel"]
+        print(f"{name:<62} {im['epe']:6.3f} {100 * im['d1_abs3']:6.2f} {100 * im['bad1']:6.2f} | "
+              f"{px['epe']:6.3f} {100 * px['d1_abs3']:6.2f} {100 * px['bad1']:6.2f} | {cpu}")
+    if args.vshift:
+        vshift_table(tiles, args, log)
+    if args.json:
+        Path(args.json).write_text(json.dumps({n: r for n, r, _ in rows}, indent=1, default=float))
+
+
+def vshift_table(tiles, args, log) -> None:
+    """EPE of each stored zero-shot fold recipe (and SGBM) when the right view is shifted dy rows."""
+    from rsadapt.data.realtex import vertical_shift
+
+    shifts = (-1.5, -0.75, 0.0, 0.75, 1.5)
+    print("\nRobustness to a residual vertical offset of the right view (image-mean EPE, px)")
+    print(f"{'method':<40} " + " ".join(f"{f'dy={d:+.2f}':>9}" for d in shifts))
+    for tag in [t for t in zoo.list_tags() if fnmatch.fnmatchcase(t, args.models)]:
+        folds = fold_models(tag, tiles, "zero_shot")
+        if folds is None:
+            continue
+        models = {tid: zoo.load_model(f, pretrained=True).eval() for tid, f in folds.items()}
+        line = []
+        for dy in shifts:
+            preds = {}
+            for s in tiles:
+                tid = s["meta"]["id"]
+                right = torch.from_numpy(vertical_shift(hwc(s["right"]), dy).transpose(2, 0, 1).copy())
+                with torch.inference_mode():
+                    preds[tid] = models[tid](s["left"][None], right[None]).disparity[0, 0].numpy()
+            line.append(score(preds, tiles)["image_mean"]["epe"])
+        print(f"{tag:<40} " + " ".join(f"{v:9.3f}" for v in line))
+
+
+if __name__ == "__main__":
+    main()

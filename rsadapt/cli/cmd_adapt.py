@@ -1,0 +1,55 @@
+"""``rsadapt adapt --dataset SPEC [--model TAG] --out DIR``: label-free adaptation of a zoo model to the
+user's own unlabelled pairs (pseudo height fields, real-texture warped pairs, consistency early stop)."""
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    from ..adapt import AdaptPlan
+
+    d = AdaptPlan()
+    p = sub.add_parser("adapt", help="adapt a zoo model to your own unlabelled pairs (no ground truth read)",
+                       description="Adapt a zoo model to unlabelled epipolar pairs: pseudo height fields from the "
+                                   "model's left-right consistent prediction, training pairs warped from the "
+                                   "target's own images, the left-right consistency (CE) of the real pairs as the "
+                                   "early stop. Writes OUT/final (local-dir:OUT/final) and OUT/report.md.")
+    p.add_argument("--dataset", required=True, metavar="SPEC", help="the target pairs (e.g. us3d:DIR, folder:DIR, "
+                                                                     "list:FILE); ground truth, if any, is ignored")
+    p.add_argument("--model", metavar="TAG", help="zoo model to start from (default: the best shipped one)")
+    p.add_argument("--out", required=True, metavar="DIR", help="new output folder")
+    p.add_argument("--steps", type=int, default=d.max_steps, help=f"most training steps (default {d.max_steps})")
+    p.add_argument("--eval-every", type=int, default=d.eval_every,
+                   help=f"steps between CE evaluations (default {d.eval_every})")
+    p.add_argument("--patience", type=int, default=d.patience,
+                   help=f"evaluations without CE improvement before stopping (default {d.patience})")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
+    p.add_argument("--max-pairs", type=int, default=d.max_pairs, help=f"pairs used (default {d.max_pairs})")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import math
+
+    import torch
+
+    from ..adapt import AdaptPlan, adapt
+    from ..errors import RsadaptError
+
+    for name in ("steps", "eval_every", "max_pairs"):
+        if getattr(args, name) < 1:
+            raise RsadaptError(f"adapt: --{name.replace('_', '-')} must be ≥ 1, got {getattr(args, name)}")
+    if args.patience < 0:
+        raise RsadaptError(f"adapt: --patience must be ≥ 0, got {args.patience}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise RsadaptError(f"adapt: --lr must be a positive number, got {args.lr}")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise RsadaptError(f"adapt: --threads must be ≥ 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    plan = AdaptPlan(max_steps=args.steps, eval_every=args.eval_every, patience=args.patience, lr=args.lr,
+                     max_pairs=args.max_pairs, seed=args.seed)
+    final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet)
+    print(final)
+    return 0

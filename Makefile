@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test fuzz bench clean
 
 $(BIN)/rsadapt: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,11 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The fuzz tests of the readers and parsers with many random examples (CI runs 30 fixed ones per target).
+FUZZ_EXAMPLES ?= 2000
+fuzz: setup
+	RSADAPT_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) RSADAPT_FUZZ_RANDOM=1 $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_fuzz.py
 
 bench: setup
 	$(BIN)/python benchmarks/bench_models.py

@@ -120,7 +120,7 @@ def tifffile_messages(path):
     finally:
         logger.handlers, logger.propagate = saved
     for message in dict.fromkeys(records):
-        warnings.warn(f"TIFF {path}: {message.replace(repr(tifffile.TiffFile), '')}", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"TIFF {path}: {message}", RuntimeWarning, stacklevel=3)
 
 
 @contextmanager

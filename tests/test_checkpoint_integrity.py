@@ -132,3 +132,15 @@ def test_resume_with_a_broken_saved_config(finished_run, tmp_path, capsys, conte
     assert rc == 2 and err.startswith("rsadapt: error:") and err.count("\n") == 1
     assert str(run / "config.json") in err
     assert (run / "config.json").read_bytes() == content
+
+
+def test_a_new_run_that_fails_before_its_first_checkpoint_leaves_nothing(tmp_path, capsys):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({**CONFIG, "data": {**CONFIG["data"], "train": f"us3d:{tmp_path / 'no-data'}"}}))
+    assert main(["train", "--config", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "no-data" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # no stray config.json: the same command can simply be rerun
+    (tmp_path / "existing").mkdir()
+    (tmp_path / "existing" / "notes.txt").write_text("mine\n")
+    assert main(["train", "--config", str(path), "--out", str(tmp_path / "existing"), "--quiet"]) == 2
+    assert sorted(p.name for p in (tmp_path / "existing").iterdir()) == ["notes.txt"]

@@ -119,6 +119,10 @@ def main() -> None:
     ap.add_argument("--tta", action="store_true", help="also rows with vflip and lrfill test-time steps")
     ap.add_argument("--vshift", action="store_true", help="also robustness to a vertical offset of the right view")
     ap.add_argument("--json", help="write every row's metrics here")
+    ap.add_argument("--readme", action="store_true",
+                    help="write the table into README.md between the bench_accuracy markers")
+    ap.add_argument("--update-cards", action="store_true",
+                    help="record each LOTO row in its zoo card's metrics ('us3d-jax LOTO')")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if not Path(args.data).is_dir():
@@ -126,6 +130,7 @@ def main() -> None:
     tiles = load_tiles(args.data)
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     rows: list[tuple[str, dict, str]] = []
+    card_rows: dict[str, dict] = {}
 
     zero = {s["meta"]["id"]: np.zeros(s["disp"].shape[-2:], np.float32) for s in tiles}
     rows.append(("zero prediction", score(zero, tiles), "-"))
@@ -158,8 +163,9 @@ def main() -> None:
             cpu_txt = f"{np.mean(cpu):.0f}/fold" if all(c is not None for c in cpu) else "n/a"
             label = f"{tag} {'LOTO zero-shot' if stage == 'zero_shot' else 'LOTO + rsadapt adapt'}"
             rows.append((label, score(preds, tiles), cpu_txt))
+            card_rows.setdefault(tag, {})[stage] = rows[-1][1]
             if args.tta:
-                for steps in (("vflip",), ("lrfill",), ("vflip", "lrfill")):
+                for steps in (("valign",), ("valign", "vflip"), ("valign", "lrfill")):
                     preds = {}
                     for tid, folder in folds.items():
                         model = zoo.load_model(folder, pretrained=True).eval()
@@ -175,8 +181,49 @@ def main() -> None:
               f"{px['epe']:6.3f} {100 * px['d1_abs3']:6.2f} {100 * px['bad1']:6.2f} | {cpu}")
     if args.vshift:
         vshift_table(tiles, args, log)
+    if args.readme:
+        write_readme(rows, len(tiles))
+    if args.update_cards:
+        update_cards(card_rows)
     if args.json:
         Path(args.json).write_text(json.dumps({n: r for n, r, _ in rows}, indent=1, default=float))
+
+
+README_START, README_END = "<!-- bench_accuracy:start -->", "<!-- bench_accuracy:end -->"
+
+
+def write_readme(rows, n_tiles: int) -> None:
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        sys.exit(f"bench_accuracy: README.md has no {README_START} … {README_END} markers")
+    lines = [README_START, "",
+             f"`python benchmarks/bench_accuracy.py --readme` on the {n_tiles} shared US3D tiles, leave-one-tile-out "
+             "(D1: error > 3 px; train CPU: core-seconds, one thread):", "",
+             "| method | EPE px | D1 % | bad-1 % | EPE px (pixel-weighted) | D1 % (pw) | bad-1 % (pw) | train CPU s |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, res, cpu in rows:
+        im, px = res["image_mean"], res["pixel"]
+        lines.append(f"| {name} | {im['epe']:.2f} | {100 * im['d1_abs3']:.1f} | {100 * im['bad1']:.1f} | "
+                     f"{px['epe']:.2f} | {100 * px['d1_abs3']:.1f} | {100 * px['bad1']:.1f} | {cpu} |")
+    lines += ["", README_END]
+    start, end = text.index(README_START), text.index(README_END) + len(README_END)
+    readme.write_text(text[:start] + "\n".join(lines) + text[end:])
+
+
+def update_cards(card_rows: dict[str, dict]) -> None:
+    from rsadapt.card import ModelCard
+
+    for tag, stages in card_rows.items():
+        path = zoo.resolve(tag) / "card.json"
+        card = ModelCard.load(path)
+        entry = {}
+        for stage, res in stages.items():
+            entry[stage] = {"image_mean": {k: res["image_mean"][k] for k in ("epe", "d1_abs3", "bad1")},
+                            "pixel": {k: res["pixel"][k] for k in ("epe", "d1_abs3", "bad1")}}
+        card.metrics["us3d-jax LOTO (benchmarks/bench_accuracy.py)"] = entry
+        card.save(path)
+        print(f"updated {path}", file=sys.stderr)
 
 
 def vshift_table(tiles, args, log) -> None:

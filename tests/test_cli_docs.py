@@ -65,7 +65,9 @@ def _specs_in_commands() -> list[str]:
     parser = build_parser()
     for argv in COMMANDS:
         args = parser.parse_args(argv)
-        for value in [getattr(args, "spec", None), getattr(args, "batch", None), *(getattr(args, "dataset", None) or [])]:
+        datasets = getattr(args, "dataset", None) or []
+        datasets = [datasets] if isinstance(datasets, str) else datasets  # `adapt --dataset` takes one
+        for value in [getattr(args, "spec", None), getattr(args, "batch", None), *datasets]:
             if isinstance(value, str) and ":" in value:
                 specs.append(value)
     return specs

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from ..adapt import AdaptPlan
+    from ..adaptation import AdaptPlan
 
     d = AdaptPlan()
     p = sub.add_parser("adapt", help="adapt a zoo model to your own unlabelled pairs (no ground truth read)",
@@ -23,6 +23,9 @@ def register(sub) -> None:
                    help=f"evaluations without CE improvement before stopping (default {d.patience})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
     p.add_argument("--max-pairs", type=int, default=d.max_pairs, help=f"pairs used (default {d.max_pairs})")
+    p.add_argument("--crop", type=int, default=d.crop, help=f"training crop (default {d.crop})")
+    p.add_argument("--val-crop", type=int, default=d.val_crop,
+                   help=f"centre crop of the real pairs for the CE (default {d.val_crop})")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -34,10 +37,10 @@ def run(args) -> int:
 
     import torch
 
-    from ..adapt import AdaptPlan, adapt
+    from ..adaptation import AdaptPlan, adapt
     from ..errors import RsadaptError
 
-    for name in ("steps", "eval_every", "max_pairs"):
+    for name in ("steps", "eval_every", "max_pairs", "crop", "val_crop"):
         if getattr(args, name) < 1:
             raise RsadaptError(f"adapt: --{name.replace('_', '-')} must be ≥ 1, got {getattr(args, name)}")
     if args.patience < 0:
@@ -49,7 +52,7 @@ def run(args) -> int:
             raise RsadaptError(f"adapt: --threads must be ≥ 1, got {args.threads}")
         torch.set_num_threads(args.threads)
     plan = AdaptPlan(max_steps=args.steps, eval_every=args.eval_every, patience=args.patience, lr=args.lr,
-                     max_pairs=args.max_pairs, seed=args.seed)
+                     max_pairs=args.max_pairs, seed=args.seed, crop=args.crop, val_crop=args.val_crop)
     final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet)
     print(final)
     return 0

@@ -25,6 +25,9 @@ def register(sub) -> None:
     p.add_argument("--max-samples", type=int, metavar="N", help="evaluate the first N samples of each dataset")
     p.add_argument("--tile", type=int, default=None, help="tile size for images too large to run whole")
     p.add_argument("--overlap", type=int, default=None, help="tile overlap for images too large to run whole")
+    p.add_argument("--tta", metavar="STEPS", help="test-time steps, comma list of valign (label-free vertical "
+                                                  "re-alignment of the right view), vflip (vertical-flip averaging), "
+                                                  "lrfill (left-right check + hole filling)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -49,13 +52,16 @@ def run(args) -> int:
         check_output(args.md, inputs=(args.json,), what="--md")
     if args.save_pred:
         ensure_folder(Path(args.save_pred), "--save-pred")
+    from ..tta import parse_steps
+
+    parse_steps(args.tta)  # a bad step fails before any work
     datasets = open_datasets(args.dataset)  # a bad spec fails before the model is built
     in_chans = args.in_chans or getattr(datasets[0][1], "bands", None)
     model = resolve_model(args.model, disp_range=args.disp_range, normalization=args.normalization,
                           in_chans=in_chans, device=args.device)
     result = evaluate(model, [ds for _, ds in datasets], save_pred=args.save_pred, max_samples=args.max_samples,
                       device=args.device, tile=args.tile, overlap=args.overlap,
-                      progress=False if args.quiet else None, name=args.model)
+                      progress=False if args.quiet else None, name=args.model, tta=args.tta or ())
     result["datasets"] = dict(zip([n for n, _ in datasets], result["datasets"].values()))
     for name, ds in result["datasets"].items():
         print(f"== {name}  ({ds['n_images']} images, {ds['n_pixels']} px, {ds['seconds_per_image']:.3f} s/img)")

@@ -67,9 +67,12 @@ class Evaluator:
     """Predicts and scores samples with one model; :func:`evaluate` is the one-call interface."""
 
     def __init__(self, model, *, device=None, max_whole_pixels: int = DEFAULT_MAX_WHOLE_PIXELS,
-                 tile: int | None = None, overlap: int | None = None, progress: bool | None = None) -> None:
+                 tile: int | None = None, overlap: int | None = None, progress: bool | None = None,
+                 tta=()) -> None:
         from ..predict import DEFAULT_OVERLAP, DEFAULT_TILE
+        from ..tta import parse_steps
 
+        self.tta = parse_steps(",".join(tta) if isinstance(tta, (list, tuple)) else tta)
         self.model = model.eval()
         self.device = torch.device(device) if device is not None else next(
             (p.device for p in model.parameters()), torch.device("cpu"))
@@ -80,7 +83,7 @@ class Evaluator:
         self.progress = progress
         self.nonfinite_pixels = 0  # NaN / Inf input pixels seen (treated as nodata)
 
-    def predict(self, left: torch.Tensor, right: torch.Tensor, nodata=None) -> np.ndarray:
+    def predict(self, left: torch.Tensor, right: torch.Tensor, nodata=None, bit_depth: int = 8) -> np.ndarray:
         """H×W float32 left disparity of one C×H×W raw pair (whole, or tiled when too large)."""
         if tuple(left.shape) != tuple(right.shape):
             raise RsadaptError(f"left and right images differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
@@ -100,10 +103,19 @@ class Evaluator:
             from ..predict import check_cost_volume
 
             check_cost_volume(self.model, h, w, self.device, what="image")
-            with torch.inference_mode():
-                out = self.model(left[None].to(self.device, torch.float32), right[None].to(self.device, torch.float32))
-            disp = out.disparity[0, 0].float().cpu().numpy()
+            pair = left[None].to(self.device, torch.float32), right[None].to(self.device, torch.float32)
+            if self.tta:
+                from ..tta import predict_with_tta
+
+                disp = predict_with_tta(self.model, *pair, self.tta, bit_depth=bit_depth)[0, 0].float().cpu().numpy()
+            else:
+                with torch.inference_mode():
+                    out = self.model(*pair)
+                disp = out.disparity[0, 0].float().cpu().numpy()
         else:
+            if self.tta:
+                raise RsadaptError(f"--tta needs images that run whole (≤ {self.max_whole_pixels} pixels); "
+                                   f"this one is {w}x{h}")
             from ..predict import TiledPredictor
 
             tiler = TiledPredictor(self.model, tile=self.tile, overlap=self.overlap, device=self.device, progress=False)
@@ -135,7 +147,7 @@ class Evaluator:
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             start = time.perf_counter()
-            pred = self.predict(sample["left"], sample["right"], meta.get("nodata"))
+            pred = self.predict(sample["left"], sample["right"], meta.get("nodata"), int(meta.get("bit_depth", 8) or 8))
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             seconds.append(time.perf_counter() - start)
@@ -189,7 +201,7 @@ def model_name(model) -> str:
 
 def evaluate(model, datasets, *, save_pred=None, max_samples: int | None = None, device=None,
              max_whole_pixels: int = DEFAULT_MAX_WHOLE_PIXELS, tile: int | None = None, overlap: int | None = None,
-             progress: bool | None = None, name: str | None = None) -> dict[str, Any]:
+             progress: bool | None = None, name: str | None = None, tta=()) -> dict[str, Any]:
     """Evaluate ``model`` (an adapted model, or anything :func:`resolve_model` reads) on each dataset.
 
     Returns ``{"model", "card", "datasets": {NAME: {epe, d1, d1_abs3, bad0.5, bad1, bad2, bad3, rmse,
@@ -202,7 +214,7 @@ def evaluate(model, datasets, *, save_pred=None, max_samples: int | None = None,
     model = resolve_model(model, device=device)
     opened = open_datasets(datasets)
     evaluator = Evaluator(model, device=device, max_whole_pixels=max_whole_pixels, tile=tile, overlap=overlap,
-                          progress=progress)
+                          progress=progress, tta=tta)
     card = getattr(model, "card", None)
     result: dict[str, Any] = {"model": name or model_name(model), "card": card.to_dict() if card is not None else None,
                               "datasets": {}}

@@ -104,7 +104,7 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     """Run the adaptation; returns ``OUT/final``."""
     from . import zoo
     from .card import ModelCard
-    from .data import load_dataset
+    from .api import load_dataset
     from .losses.consistency import dataset_consistency_error
     from .train import run_training
 

@@ -199,9 +199,13 @@ def count_nonfinite(raster, rows: int = 512) -> int:
 
 def check_tiling(tile, overlap, align: int = 1) -> None:
     """One-line errors for tile / overlap values the tiler cannot honour (before any rounding)."""
-    if not isinstance(tile, (int, np.integer)) or isinstance(tile, bool) or tile <= 0:
+    def number(value) -> bool:
+        return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
+            and math.isfinite(float(value))
+
+    if not number(tile) or tile <= 0:
         raise RsadaptError(f"--tile must be a positive number of pixels, got {tile}")
-    if not isinstance(overlap, (int, np.integer)) or isinstance(overlap, bool) or overlap < 0:
+    if not number(overlap) or overlap < 0:
         raise RsadaptError(f"--overlap must be a number of pixels >= 0, got {overlap}")
     if tile < align:
         raise RsadaptError(f"--tile {tile} is smaller than the model's divisor {align}: tiles must be at least "

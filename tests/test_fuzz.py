@@ -6,9 +6,11 @@ CI runs a bounded number of examples per target (``RSADAPT_FUZZ_EXAMPLES``, defa
 runs many more."""
 from __future__ import annotations
 
+import atexit
 import io
 import json
 import os
+import shutil
 import string
 import tempfile
 import tracemalloc
@@ -31,6 +33,7 @@ FUZZ = settings(max_examples=EXAMPLES, deadline=5000, derandomize=os.environ.get
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large], database=None)
 ALLOC_BOUND = 64 * 2 ** 20  # no input here is over a few KB: nothing may allocate more than 64 MiB for it
 SCRATCH = Path(tempfile.mkdtemp(prefix="rsadapt-fuzz-"))
+atexit.register(shutil.rmtree, SCRATCH, ignore_errors=True)
 
 
 def _seed_files() -> dict[str, bytes]:

@@ -11,14 +11,49 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _onednn(x: torch.Tensor) -> bool:
+    return x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
+
+
 def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding) -> torch.Tensor:
-    """3D convolution that always takes oneDNN on CPU float32: PyTorch's backend heuristic sends batch-1
-    volumes with N·C·D·H ≤ 20480 to its native kernel, 4–40× slower for CFNet's cost volumes."""
-    if (x.device.type == "cpu" and x.dtype == torch.float32 and weight.shape[-1] > 1
-            and torch.backends.mkldnn.is_available()):
-        return torch.ops.aten.mkldnn_convolution(x.contiguous(), weight, bias, list(padding), list(stride),
-                                                 [1, 1, 1], 1)
+    """3D convolution that always takes oneDNN on CPU float32, on channels-last volumes: PyTorch's
+    backend heuristic sends batch-1 volumes with N·C·D·H ≤ 20480 to its native kernel (4–40× slower for
+    CFNet's cost volumes), and oneDNN runs these small-channel volumes faster channels-last (NDHWC) than
+    NCDHW. The output stays channels-last, so a chain of convs converts the layout once."""
+    if _onednn(x):
+        cl = torch.channels_last_3d
+        return torch.ops.aten.mkldnn_convolution(x.contiguous(memory_format=cl), weight.contiguous(memory_format=cl),
+                                                 bias, list(padding), list(stride), [1, 1, 1], 1)
     return F.conv3d(x, weight, bias, stride, padding)
+
+
+def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, output_padding) -> torch.Tensor:
+    """Transposed 3D convolution; at inference on CPU through oneDNN (PyTorch's own path for these
+    shapes is its slow reference kernel). oneDNN's op has no autograd, so training keeps PyTorch's."""
+    if _onednn(x) and not torch.is_grad_enabled():
+        cl = torch.channels_last_3d
+        return torch.ops.mkldnn._convolution_transpose_pointwise(
+            x.contiguous(memory_format=cl), weight, bias, list(padding), list(output_padding), list(stride),
+            [1, 1, 1], 1, "none", [], "")
+    return F.conv_transpose3d(x, weight, bias, stride, padding, output_padding)
+
+
+def mish(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
+    """Mish, x·tanh(softplus(x)). Without autograd it is computed as x − 2x / ((1 + eˣ)² + 1): one
+    exponential and three cheap passes, about twice as fast as ``F.mish`` on CPU (its log1p and tanh
+    dominate these cost volumes), equal to it within 2e-6 absolute; eˣ overflowing gives x exactly."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return F.mish(x, inplace=inplace)
+    t = torch.exp(x)
+    t.add_(1).square_().add_(1)
+    return torch.addcdiv(x, x, t, value=-2, out=x if inplace else t)
+
+
+class Mish(nn.Module):
+    """In-place Mish with the fast inference path of :func:`mish` (no parameters)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return mish(x, inplace=True)
 
 
 def _folded(conv_weight: torch.Tensor, bn: nn.modules.batchnorm._BatchNorm, out_dim: int = 0):
@@ -62,7 +97,7 @@ class DeconvBN3d(nn.Sequential):
         if bn.training:
             return bn(deconv(x))
         weight, bias = _folded(deconv.weight, bn, out_dim=1)  # transposed weights are in×out×k…
-        return F.conv_transpose3d(x, weight, bias, deconv.stride, deconv.padding, deconv.output_padding)
+        return conv_transpose3d(x, weight, bias, deconv.stride, deconv.padding, deconv.output_padding)
 
 
 def conv_bn(in_ch: int, out_ch: int, kernel: int, stride: int, pad: int, dilation: int = 1) -> ConvBN2d:
@@ -84,7 +119,7 @@ class BasicBlock(nn.Module):
 
     def __init__(self, in_ch: int, out_ch: int, stride: int = 1) -> None:
         super().__init__()
-        self.conv1 = nn.Sequential(conv_bn(in_ch, out_ch, 3, stride, 1), nn.Mish(inplace=True))
+        self.conv1 = nn.Sequential(conv_bn(in_ch, out_ch, 3, stride, 1), Mish())
         self.conv2 = conv_bn(out_ch, out_ch, 3, 1, 1)
         self.downsample = None
         if stride != 1 or in_ch != out_ch:
@@ -102,7 +137,7 @@ class ConvBNMish(nn.Module):
     def __init__(self, channels: int) -> None:
         super().__init__()
         self.cbr_unit = nn.Sequential(nn.Conv2d(channels, channels, 1, 1, 0, bias=False), nn.BatchNorm2d(channels),
-                                      nn.Mish(inplace=True))
+                                      Mish())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv, bn, act = self.cbr_unit
@@ -138,20 +173,20 @@ class PyramidPooling(nn.Module):
         for kernel, path in zip(pool_kernels(h, w, len(self.path_module_list)), self.path_module_list):
             pooled = path(F.avg_pool2d(x, kernel, stride=kernel))
             total = total + 0.25 * F.interpolate(pooled, size=(h, w), mode="bilinear", align_corners=False)
-        return F.mish(total / 2.0)
+        return mish(total / 2.0)
 
 
 def _upconv(in_ch: int, out_ch: int) -> nn.Sequential:
     return nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), conv_bn(in_ch, out_ch, 3, 1, 1),
-                         nn.Mish(inplace=True))
+                         Mish())
 
 
 def _iconv(in_ch: int, out_ch: int) -> nn.Sequential:
-    return nn.Sequential(conv_bn(in_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True))
+    return nn.Sequential(conv_bn(in_ch, out_ch, 3, 1, 1), Mish())
 
 
 def _head(in_ch: int, mid_ch: int, out_ch: int) -> nn.Sequential:
-    return nn.Sequential(conv_bn(in_ch, mid_ch, 3, 1, 1), nn.Mish(inplace=True), nn.Conv2d(mid_ch, out_ch, 1, bias=False))
+    return nn.Sequential(conv_bn(in_ch, mid_ch, 3, 1, 1), Mish(), nn.Conv2d(mid_ch, out_ch, 1, bias=False))
 
 
 class FeatureExtraction(nn.Module):
@@ -161,9 +196,9 @@ class FeatureExtraction(nn.Module):
                  concat: tuple[int, ...], concat_mid: tuple[int, ...]) -> None:
         super().__init__()
         c2, c3, c4, c5, c6 = blocks
-        self.firstconv = nn.Sequential(conv_bn(in_chans, stem, 3, 2, 1), nn.Mish(inplace=True),
-                                       conv_bn(stem, stem, 3, 1, 1), nn.Mish(inplace=True),
-                                       conv_bn(stem, stem, 3, 1, 1), nn.Mish(inplace=True))
+        self.firstconv = nn.Sequential(conv_bn(in_chans, stem, 3, 2, 1), Mish(),
+                                       conv_bn(stem, stem, 3, 1, 1), Mish(),
+                                       conv_bn(stem, stem, 3, 1, 1), Mish())
         self.layer2 = nn.Sequential(BasicBlock(stem, c2, 1))
         self.layer3 = nn.Sequential(BasicBlock(c2, c3, 2))
         self.layer4 = nn.Sequential(BasicBlock(c3, c4, 2))
@@ -180,7 +215,8 @@ class FeatureExtraction(nn.Module):
             setattr(self, f"concat{i + 2}", _head(ch, concat_mid[i], concat[i]))
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        x2 = self.layer2(self.firstconv(x))
+        # channels-last: oneDNN's 2D convs run ~2× faster on NHWC; the maps leave in the standard layout
+        x2 = self.layer2(self.firstconv(x.contiguous(memory_format=torch.channels_last)))
         x3 = self.layer3(x2)
         x4 = self.layer4(x3)
         x5 = self.layer5(x4)
@@ -190,16 +226,16 @@ class FeatureExtraction(nn.Module):
         d3 = self.iconv3(torch.cat((x3, self.upconv4(d4)), 1))
         d2 = self.iconv2(torch.cat((x2, self.upconv3(d3)), 1))
         maps = {2: d2, 3: d3, 4: d4, 5: d5, 6: x6}
-        out = {f"gw{k}": getattr(self, f"gw{k}")(v) for k, v in maps.items()}
-        out.update({f"concat{k}": getattr(self, f"concat{k}")(v) for k, v in maps.items()})
+        out = {f"gw{k}": getattr(self, f"gw{k}")(v).contiguous() for k, v in maps.items()}
+        out.update({f"concat{k}": getattr(self, f"concat{k}")(v).contiguous() for k, v in maps.items()})
         return out
 
 
 def residual_pair(in_ch: int, out_ch: int) -> tuple[nn.Sequential, nn.Sequential]:
     """Two 3D conv pairs: the first ends in Mish, the second is added to its input (``dres0``/``dres1``)."""
-    first = nn.Sequential(conv_bn_3d(in_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True),
-                          conv_bn_3d(out_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True))
-    second = nn.Sequential(conv_bn_3d(out_ch, out_ch, 3, 1, 1), nn.Mish(inplace=True),
+    first = nn.Sequential(conv_bn_3d(in_ch, out_ch, 3, 1, 1), Mish(),
+                          conv_bn_3d(out_ch, out_ch, 3, 1, 1), Mish())
+    second = nn.Sequential(conv_bn_3d(out_ch, out_ch, 3, 1, 1), Mish(),
                            conv_bn_3d(out_ch, out_ch, 3, 1, 1))
     return first, second
 
@@ -209,10 +245,10 @@ class Hourglass(nn.Module):
 
     def __init__(self, ch: int) -> None:
         super().__init__()
-        self.conv1 = nn.Sequential(conv_bn_3d(ch, 2 * ch, 3, 2, 1), nn.Mish(inplace=True))
-        self.conv2 = nn.Sequential(conv_bn_3d(2 * ch, 2 * ch, 3, 1, 1), nn.Mish(inplace=True))
-        self.conv3 = nn.Sequential(conv_bn_3d(2 * ch, 4 * ch, 3, 2, 1), nn.Mish(inplace=True))
-        self.conv4 = nn.Sequential(conv_bn_3d(4 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv1 = nn.Sequential(conv_bn_3d(ch, 2 * ch, 3, 2, 1), Mish())
+        self.conv2 = nn.Sequential(conv_bn_3d(2 * ch, 2 * ch, 3, 1, 1), Mish())
+        self.conv3 = nn.Sequential(conv_bn_3d(2 * ch, 4 * ch, 3, 2, 1), Mish())
+        self.conv4 = nn.Sequential(conv_bn_3d(4 * ch, 4 * ch, 3, 1, 1), Mish())
         self.conv5 = deconv_bn_3d(4 * ch, 2 * ch)
         self.conv6 = deconv_bn_3d(2 * ch, ch)
         self.redir1 = conv_bn_3d(ch, ch, 1, 1, 0)
@@ -221,8 +257,8 @@ class Hourglass(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv2 = self.conv2(self.conv1(x))
         conv4 = self.conv4(self.conv3(conv2))
-        conv5 = F.mish(self.conv5(conv4) + self.redir2(conv2))
-        return F.mish(self.conv6(conv5) + self.redir1(x))
+        conv5 = mish(self.conv5(conv4) + self.redir2(conv2))
+        return mish(self.conv6(conv5) + self.redir1(x))
 
 
 class HourglassUp(nn.Module):
@@ -235,14 +271,14 @@ class HourglassUp(nn.Module):
     def __init__(self, ch: int) -> None:
         super().__init__()
         self.conv1 = Conv3d(ch, 2 * ch, 3, stride=2, padding=1, bias=False)
-        self.conv2 = nn.Sequential(conv_bn_3d(2 * ch, 2 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv2 = nn.Sequential(conv_bn_3d(2 * ch, 2 * ch, 3, 1, 1), Mish())
         self.conv3 = Conv3d(2 * ch, 4 * ch, 3, stride=2, padding=1, bias=False)
-        self.conv4 = nn.Sequential(conv_bn_3d(4 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.conv4 = nn.Sequential(conv_bn_3d(4 * ch, 4 * ch, 3, 1, 1), Mish())
         self.conv8 = deconv_bn_3d(4 * ch, 2 * ch)
         self.conv9 = deconv_bn_3d(2 * ch, ch)
-        self.combine1 = nn.Sequential(conv_bn_3d(4 * ch, 2 * ch, 3, 1, 1), nn.Mish(inplace=True))
-        self.combine2 = nn.Sequential(conv_bn_3d(6 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
-        self.combine3 = nn.Sequential(conv_bn_3d(6 * ch, 4 * ch, 3, 1, 1), nn.Mish(inplace=True))
+        self.combine1 = nn.Sequential(conv_bn_3d(4 * ch, 2 * ch, 3, 1, 1), Mish())
+        self.combine2 = nn.Sequential(conv_bn_3d(6 * ch, 4 * ch, 3, 1, 1), Mish())
+        self.combine3 = nn.Sequential(conv_bn_3d(6 * ch, 4 * ch, 3, 1, 1), Mish())
         self.redir1 = conv_bn_3d(ch, ch, 1, 1, 0)
         self.redir2 = conv_bn_3d(2 * ch, 2 * ch, 1, 1, 0)
         self.redir3 = conv_bn_3d(4 * ch, 4 * ch, 1, 1, 0)
@@ -253,10 +289,10 @@ class HourglassUp(nn.Module):
         conv2 = self.conv2(down16)
         down32 = self.combine2(torch.cat((self.conv3(conv2), volume32), 1))
         conv4 = self.conv4(down32)
-        conv8 = F.mish(self.conv8(conv4) + self.redir2(conv2))
-        return F.mish(self.conv9(conv8) + self.redir1(x))
+        conv8 = mish(self.conv8(conv4) + self.redir2(conv2))
+        return mish(self.conv9(conv8) + self.redir1(x))
 
 
 def classifier(ch: int) -> nn.Sequential:
     """3D conv head turning a cost feature volume into one matching cost per candidate."""
-    return nn.Sequential(conv_bn_3d(ch, ch, 3, 1, 1), nn.Mish(inplace=True), Conv3d(ch, 1, 3, 1, 1, bias=False))
+    return nn.Sequential(conv_bn_3d(ch, ch, 3, 1, 1), Mish(), Conv3d(ch, 1, 3, 1, 1, bias=False))

@@ -33,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 import rsadapt  # noqa: E402
 from rsadapt import zoo  # noqa: E402
-from rsadapt.classic import sgbm  # noqa: E402
+from rsadapt.classic import estimate_vertical_offset, sgbm  # noqa: E402
+from rsadapt.data.realtex import vertical_shift  # noqa: E402
 from rsadapt.metrics import MetricAccumulator  # noqa: E402
 from rsadapt.tta import predict_with_tta  # noqa: E402
 
@@ -136,9 +137,18 @@ def main() -> None:
     rows.append(("zero prediction", score(zero, tiles), "-"))
     if not args.no_sgbm:
         t0 = time.process_time()
-        preds, _ = sgbm_loto(tiles, log)
+        preds, chosen = sgbm_loto(tiles, log)
         rows.append((f"OpenCV SGBM {SGBM_RANGE}, LR check + fill (LOTO-tuned)", score(preds, tiles),
                      f"tuning {time.process_time() - t0:.0f}"))
+        aligned = {}
+        for s in tiles:  # the same label-free vertical re-alignment the networks get (+valign)
+            tid, bits = s["meta"]["id"], int(s["meta"]["bit_depth"])
+            left, right = hwc(s["left"]), hwc(s["right"])
+            dy = estimate_vertical_offset(left, right, preds[tid], bit_depth=bits)
+            aligned[tid], _ = sgbm(left, vertical_shift(np.ascontiguousarray(right), -dy), SGBM_RANGE,
+                                   bit_depth=bits, **chosen[tid])
+            log(f"  sgbm +valign {tid}: dy {dy:+.3f}")
+        rows.append((f"OpenCV SGBM {SGBM_RANGE}, LR check + fill (LOTO-tuned) +valign", score(aligned, tiles), ""))
 
     for tag in [t for t in zoo.list_tags() if fnmatch.fnmatchcase(t, args.models)]:
         card = rsadapt.ModelCard.load(zoo.resolve(tag) / "card.json")
@@ -150,27 +160,25 @@ def main() -> None:
                     break
                 log(f"  {tag}: zero-shot (shipped weights)")
                 model = zoo.load_model(tag, pretrained=True).eval()
-                rows.append((f"{tag} zero-shot", score(predict_tiles(model, tiles), tiles), "(synthetic only)"))
+                for steps in [(), ("valign",)]:
+                    rows.append((f"{tag} zero-shot" + (" +valign" if steps else ""),
+                                 score(predict_tiles(model, tiles, tta=steps), tiles), "" if steps else "(synthetic only)"))
                 continue
             if folds is None:
                 continue
-            preds, cpu = {}, []
-            for tid, folder in folds.items():
-                log(f"  {tag} {stage} fold {tid}")
-                model = zoo.load_model(folder, pretrained=True).eval()
-                preds.update(predict_tiles(model, tiles, only={tid}))
-                cpu.append(timing(folder))
+            cpu = [timing(folder) for folder in folds.values()]
             cpu_txt = f"{np.mean(cpu):.0f}/fold" if all(c is not None for c in cpu) else "n/a"
             label = f"{tag} {'LOTO zero-shot' if stage == 'zero_shot' else 'LOTO + rsadapt adapt'}"
-            rows.append((label, score(preds, tiles), cpu_txt))
-            card_rows.setdefault(tag, {})[stage] = rows[-1][1]
-            if args.tta:
-                for steps in (("valign",), ("valign", "vflip"), ("valign", "lrfill")):
-                    preds = {}
-                    for tid, folder in folds.items():
-                        model = zoo.load_model(folder, pretrained=True).eval()
-                        preds.update(predict_tiles(model, tiles, only={tid}, tta=steps))
-                    rows.append((f"{label} +{'+'.join(steps)}", score(preds, tiles), ""))
+            models = {tid: zoo.load_model(folder, pretrained=True).eval() for tid, folder in folds.items()}
+            variants = [(), ("valign",)] + ([("valign", "vflip"), ("valign", "lrfill")] if args.tta else [])
+            for steps in variants:
+                log(f"  {tag} {stage} {'+'.join(steps) or 'plain'}")
+                preds = {}
+                for tid, model in models.items():
+                    preds.update(predict_tiles(model, tiles, only={tid}, tta=steps))
+                rows.append((label + (f" +{'+'.join(steps)}" if steps else ""), score(preds, tiles),
+                             cpu_txt if not steps else ""))
+                card_rows.setdefault(tag, {})[stage + ("+" + "+".join(steps) if steps else "")] = rows[-1][1]
 
     print(f"US3D JAX tiles: {len(tiles)} from {args.data}; leave-one-tile-out; threads={args.threads}")
     print(f"{'method':<62} {'EPE':>6} {'D1%':>6} {'bad1%':>6} | {'EPE':>6} {'D1%':>6} {'bad1%':>6} | train CPU s")

@@ -2,15 +2,17 @@
 
 No ground truth is read. The recipe (the one bench_accuracy measured best):
 
-1. the starting model predicts every target pair; the left-right check keeps the consistent pixels and
-   the holes are filled (``rsadapt.classic``): a *pseudo height field* per pair, never used as a label;
-2. training pairs are made from the target's own images (``realtex``): a left crop of either view is
-   warped into a right view by a signed disparity field, exact by construction — half the fields are
-   procedural scenes, the others the pseudo field rescaled and shifted (so the network sees the target's
-   texture, radiometric changes between dates and buildings where the target has them);
-3. supervised fine-tuning on those pairs, with the left-right consistency CE of the *real* target pairs
-   as the early stop (the study's criterion): evaluated every ``eval_every`` steps, stopping after
-   ``patience`` evaluations without improvement, keeping the lowest-CE weights;
+1. the starting model predicts every target pair; the residual vertical parallax is estimated under
+   that prediction (census) and the right view re-aligned; the left-right check of the new prediction
+   keeps its consistent pixels: a sparse *pseudo disparity* per pair;
+2. training pairs: with probability ``real`` a crop of a re-aligned real pair with its pseudo
+   disparity as a sparse label (self-training on the target's true radiometry), otherwise a crop of the
+   target's own images warped into a right view by a signed field, exact by construction (procedural
+   scenes, or the hole-filled pseudo disparity rescaled and shifted) with multi-date radiometry;
+3. fine-tuning with batch-norm statistics frozen (batches of 2), with the left-right consistency CE of
+   the re-aligned real target pairs as the early stop (the study's criterion): evaluated every
+   ``eval_every`` steps, stopping after ``patience`` evaluations without improvement, keeping the
+   lowest-CE weights;
 4. ``OUT/final`` (a zoo-ready model folder, ``local-dir:OUT/final``) and ``OUT/report.md`` (CE before /
    after, the CE curve).
 """
@@ -37,7 +39,8 @@ class AdaptPlan:
     max_steps: int = 300
     eval_every: int = 50
     patience: int = 2
-    lr: float = 1e-4
+    lr: float = 5e-5
+    real: float = 0.5
     crop: int = 224
     batch_size: int = 2
     val_crop: int = 512
@@ -70,33 +73,41 @@ def _check_out(out: Path) -> None:
         raise RsadaptError(f"adapt: parent folder {parent} of --out does not exist")
 
 
-def write_sources(dataset, model, folder: Path, *, max_pairs: int, quiet: bool) -> list[str]:
-    """Copy the target pairs into a US3D-layout folder with the model's consistent, filled prediction
-    as ``_LEFT_DSP`` (the pseudo height field realtex warps with). Returns the pair ids."""
-    from .classic import fill_holes, lr_check
+def write_sources(dataset, model, folder: Path, *, max_pairs: int, quiet: bool) -> tuple[list[str], list[float]]:
+    """Copy the target pairs into a US3D-layout folder — the right view re-aligned by the residual
+    vertical parallax found under the model's prediction — with the model's left-right consistent
+    prediction as ``_LEFT_DSP`` (NaN elsewhere): the pseudo height field realtex warps with and the
+    sparse pseudo label of the real crops. Returns the pair ids and the vertical offsets found."""
+    from .classic import lr_check
     from .io import write_tiff
+    from .tta import align_right
 
     folder.mkdir(parents=True, exist_ok=True)
-    ids = []
+    ids, shifts = [], []
     n = min(len(dataset), max_pairs)
     for i in range(n):
         sample = dataset[i]
         ident = "".join(c if c.isalnum() else "_" for c in str(sample["meta"]["id"]))[:80] or f"pair{i:04d}"
         ident = f"P{i:04d}_{ident}"
-        left, right = sample["left"][None], sample["right"][None]
+        bit_depth = int(sample["meta"].get("bit_depth", 8) or 8)
+        left = sample["left"][None]
+        right, (dy,) = align_right(model, left, sample["right"][None], bit_depth)
         with torch.inference_mode():
             d_left = model(left, right).disparity[0, 0].numpy()
             d_right = model.predict_right(left, right).disparity[0, 0].numpy()
         ok = lr_check(d_left, d_right, threshold=1.0)
-        pseudo = fill_holes(d_left, ok, median=5) if ok.mean() > 0.05 else d_left
+        pseudo = np.where(ok, d_left, np.nan)
+        sample["right"] = right[0]
         dtype = np.uint16 if int(sample["meta"].get("bit_depth", 8)) > 8 else np.uint8
         to_img = lambda t: np.clip(np.rint(t.numpy().transpose(1, 2, 0)), 0, np.iinfo(dtype).max).astype(dtype)  # noqa: E731
         write_tiff(folder / f"{ident}_LEFT_RGB.tif", to_img(sample["left"]))
         write_tiff(folder / f"{ident}_RIGHT_RGB.tif", to_img(sample["right"]))
         write_tiff(folder / f"{ident}_LEFT_DSP.tif", pseudo.astype(np.float32))
         ids.append(ident)
-        _say(f"adapt: pseudo field {i + 1}/{n} ({ident}): {100 * ok.mean():.0f}% left-right consistent", quiet)
-    return ids
+        shifts.append(float(dy))
+        _say(f"adapt: pair {i + 1}/{n} ({ident}): vertical offset {dy:+.3f} rows, {100 * ok.mean():.0f}% of the "
+             f"prediction left-right consistent", quiet)
+    return ids, shifts
 
 
 def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = None, plan: AdaptPlan | None = None,
@@ -121,15 +132,16 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     max_disp = max(4.0, min(abs(dmin), abs(dmax)) - 4.0)
     t0 = time.time()
     out.mkdir(parents=True, exist_ok=True)
-    ids = write_sources(target, model, out / "sources", max_pairs=plan.max_pairs, quiet=quiet)
-    val_spec = dataset_spec + ("&" if "?" in dataset_spec else "?") + f"gt=0&crop={plan.val_crop}"
+    ids, shifts = write_sources(target, model, out / "sources", max_pairs=plan.max_pairs, quiet=quiet)
+    # CE on the real pairs as re-aligned (the ones the model is adapted to; the pseudo labels are ignored)
+    val_spec = f"us3d:{(out / 'sources').resolve()}?gt=0&crop={plan.val_crop}"
     val = load_dataset(val_spec)
     ce_before = dataset_consistency_error(model, val)
     _say(f"adapt: {tag}, {len(ids)} target pair(s); CE before {ce_before:.3f}", quiet)
-    train_spec = (f"realtex:{(out / 'sources').resolve()}:100000:{plan.seed}?size={plan.crop}&field=mix&real=0"
-                  f"&max_disp={max_disp:g}&vshift=1.5")
+    train_spec = (f"realtex:{(out / 'sources').resolve()}:100000:{plan.seed}?size={plan.crop}&field=mix"
+                  f"&real={plan.real:g}&max_disp={max_disp:g}&vshift=1.5")
     config = {
-        "model": {"arch": tag},
+        "model": {"arch": tag, "freeze_bn": True},
         "data": {"train": train_spec, "val": val_spec, "crop": None, "batch_size": plan.batch_size, "flip": True},
         "manner": "supervised",
         "optim": {"preset": "custom", "lr": plan.lr, "schedule": "constant", "grad_clip": 5.0},
@@ -148,7 +160,8 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     history = [h for h in result.history if h.get("ce") is not None]
     ce_after = min(h["ce"] for h in history) if history else float("nan")
     seconds = time.time() - t0
-    report = {"model": tag, "dataset": dataset_spec, "pairs": ids, "ce_before": ce_before, "ce_after": ce_after,
+    report = {"model": tag, "dataset": dataset_spec, "pairs": ids, "vertical_offsets": shifts,
+              "ce_before": ce_before, "ce_after": ce_after,
               "best_step": result.best_step, "steps": result.steps, "stop_reason": result.stop_reason,
               "seconds": seconds, "threads": torch.get_num_threads(), "plan": asdict(plan),
               "ce_curve": [(h["step"], h["ce"]) for h in history]}

@@ -47,14 +47,15 @@ def test_adapt_writes_a_loadable_model_and_a_true_report(target, start_model, tm
     assert report["pairs"] and len(report["pairs"]) == 2
     assert [s for s, _ in report["ce_curve"]] == [0, 2, 4][:len(report["ce_curve"])]
     model = zoo.load_model(f"local-dir:{out / 'final'}", pretrained=True).eval()
-    val = rsadapt.load_dataset(f"us3d:{target}?gt=0&crop=96")
+    val = rsadapt.load_dataset(f"us3d:{out / 'sources'}?gt=0&crop=96")  # the re-aligned pairs
     ce = dataset_consistency_error(model, val)
     assert ce == pytest.approx(report["ce_after"], rel=1e-4)  # the kept weights are the lowest-CE ones
     assert report["ce_after"] == pytest.approx(min(c for _, c in report["ce_curve"]))
     # the pseudo fields are the start model's consistent, filled prediction: finite everywhere
     pseudo = rsadapt.io.read_disparity(out / "sources" / f"{report['pairs'][0]}_LEFT_DSP.tif", None)
-    assert pseudo.shape == (128, 128) and np.isfinite(pseudo).all()
+    assert pseudo.shape == (128, 128) and 0 < np.isfinite(pseudo).mean() <= 1  # consistent pixels only
     assert "CE" in (out / "report.md").read_text()
+    assert len(report["vertical_offsets"]) == 2 and all(abs(v) <= 3 for v in report["vertical_offsets"])
 
 
 @pytest.mark.parametrize("extra, message", [(["--steps", "0"], "--steps"), (["--lr", "nan"], "--lr"),

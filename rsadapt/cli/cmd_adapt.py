@@ -24,6 +24,8 @@ def register(sub) -> None:
     p.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
     p.add_argument("--max-pairs", type=int, default=d.max_pairs, help=f"pairs used (default {d.max_pairs})")
     p.add_argument("--crop", type=int, default=d.crop, help=f"training crop (default {d.crop})")
+    p.add_argument("--real", type=float, default=d.real,
+                   help=f"share of real re-aligned crops with pseudo labels (default {d.real:g})")
     p.add_argument("--val-crop", type=int, default=d.val_crop,
                    help=f"centre crop of the real pairs for the CE (default {d.val_crop})")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
@@ -43,6 +45,8 @@ def run(args) -> int:
     for name in ("steps", "eval_every", "max_pairs", "crop", "val_crop"):
         if getattr(args, name) < 1:
             raise RsadaptError(f"adapt: --{name.replace('_', '-')} must be ≥ 1, got {getattr(args, name)}")
+    if not (0 <= args.real <= 1):
+        raise RsadaptError(f"adapt: --real must be in [0, 1], got {args.real}")
     if args.patience < 0:
         raise RsadaptError(f"adapt: --patience must be ≥ 0, got {args.patience}")
     if not (math.isfinite(args.lr) and args.lr > 0):
@@ -52,7 +56,8 @@ def run(args) -> int:
             raise RsadaptError(f"adapt: --threads must be ≥ 1, got {args.threads}")
         torch.set_num_threads(args.threads)
     plan = AdaptPlan(max_steps=args.steps, eval_every=args.eval_every, patience=args.patience, lr=args.lr,
-                     max_pairs=args.max_pairs, seed=args.seed, crop=args.crop, val_crop=args.val_crop)
+                     max_pairs=args.max_pairs, seed=args.seed, crop=args.crop, val_crop=args.val_crop,
+                     real=args.real)
     final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet)
     print(final)
     return 0

@@ -38,6 +38,7 @@ SCHEMA: dict[str, Any] = {
         "arch": (str, None, "architecture name (rsadapt models), zoo tag (arch.tag) or local model dir"),
         "kwargs": (dict, {}, "keyword arguments of the architecture factory"),
         "pretrained": (bool, True, "load the weights of a zoo tag / local dir (ignored for a bare arch)"),
+        "freeze_bn": (bool, False, "keep batch-norm statistics fixed while training (small-batch fine-tuning)"),
     },
     "adapter": {
         "disp_range": ((list, NoneType), None, "[dmin, dmax) in full-resolution px; null: the arch default "

@@ -76,6 +76,8 @@ def _prepare_run_dir(run_dir: Path, resolved: dict, *, resume: bool, ctx: DistCo
 
         saved = load_config_file(config_path)
         try:
+            # resolved again: a config saved before a key was added compares with that key's default
+            saved = resolve_config(saved)
             saved_hash = config_hash(saved)
         except (TypeError, ValueError):  # NaN / Infinity in a hand-edited file
             raise RsadaptError(f"{config_path}: the saved config holds a non-finite number; it cannot be "
@@ -264,6 +266,10 @@ class _Trainer:
         batch = {k: (v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
                  for k, v in batch.items()}
         self.model.train()
+        if self.cfg["model"].get("freeze_bn"):
+            for m in self.model.modules():
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                    m.eval()
         with self.autocast():
             total = self.loss_module(batch)
         value = float(total.detach())

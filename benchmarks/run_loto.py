@@ -96,6 +96,9 @@ def main() -> None:
             if dst.exists():
                 shutil.rmtree(dst)
             shutil.copytree(src, dst)
+            report = src.parent / "report.json"
+            if report.is_file():  # rsadapt adapt's report (CE curve, vertical offsets)
+                shutil.copy2(report, dst / "adapt_report.json")
             prior = extra.get("prior_cpu_seconds", 0.0)
             (dst / "timing.json").write_text(json.dumps({"cpu_seconds": cpu + prior, "wall_seconds": wall,
                                                          "threads": 1, **extra}, indent=1))

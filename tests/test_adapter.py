@@ -151,7 +151,7 @@ def test_native_range_change_rebuilds_with_same_weights():
         assert torch.equal(value, model.network.state_dict()[key]), key
 
 
-def _learn_negative_shift(arch: str, build_range, steps: int, lr: float) -> float:
+def _learn_negative_shift(arch: str, build_range, steps: int, lr: float, **kwargs) -> float:
     image = us3d_left()
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
@@ -162,7 +162,8 @@ def _learn_negative_shift(arch: str, build_range, steps: int, lr: float) -> floa
         disp = torch.stack([torch.full((1, size, size), float(shifts[i % 2])) for i in range(len(points))])
         return {"left": torch.stack([p[0] for p in pairs]), "right": torch.stack([p[1] for p in pairs]), "disp": disp}
 
-    model = adapt(rsadapt.create_model(arch, disp_range=build_range), disp_range=(-8, 8), normalization="image")
+    model = adapt(rsadapt.create_model(arch, disp_range=build_range, **kwargs), disp_range=(-8, 8),
+                  normalization="image")
     loss = build_loss("supervised")
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     model.train()
@@ -189,8 +190,10 @@ def test_shift_strategy_learns_negative_shift_on_gwc_timm():
 def test_native_path_learns_negative_shift_on_hmsmnet():
     if "hmsmnet_tiny" not in rsadapt.list_models():
         pytest.skip("hmsmnet plugin not registered")
-    # 300 steps at 2e-3: ~0.1 px with 1 or 2 threads (150 steps at 5e-3 was 0.95–1.98 px, thread dependent)
-    assert _learn_negative_shift("hmsmnet_tiny", (-8, 8), steps=300, lr=2e-3) < 1.0
+    # 300 steps at 2e-3: ~0.1 px with 1 or 2 threads (150 steps at 5e-3 was 0.95–1.98 px, thread dependent).
+    # Two residual blocks: the tiny variant's ten (the faithful structure) learn this slower than the test
+    # can afford; the native signed path under test is the same.
+    assert _learn_negative_shift("hmsmnet_tiny", (-8, 8), steps=300, lr=2e-3, dilations=(1, 2)) < 1.0
 
 
 def test_compute_stats_equals_numpy_over_valid_pixels(tmp_path):

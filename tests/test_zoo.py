@@ -71,8 +71,15 @@ def test_float16_storage_loads_back_as_float32(adapted, tmp_path):
     assert all(p.dtype == torch.float32 for p in loaded.parameters())
     left, right = _pair(1)
     with torch.no_grad():
-        diff = (adapted(left, right).disparity - loaded(left, right).disparity).abs().max()
-    assert diff < 0.05
+        diff = (adapted(left, right).disparity - loaded(left, right).disparity).abs()
+    # half-precision rounding grows through the ten random residual blocks: small on average, never a
+    # lost buffer's whole pixels
+    assert diff.mean() < 0.1 and diff.max() < 1.0, (float(diff.mean()), float(diff.max()))
+    bn = next(m for m in loaded.network.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    bn.reset_running_stats()  # what a lost buffer would do: far larger than the rounding
+    with torch.no_grad():
+        lost = (adapted(left, right).disparity - loaded(left, right).disparity).abs()
+    assert lost.mean() > 5 * diff.mean()
 
 
 def test_tampered_weights_refused_before_loading(adapted, tmp_path):

@@ -14,6 +14,7 @@ from .hookspecs import hookimpl  # noqa: E402
 from .plugins import list_plugins, register_plugin, reload_plugins  # noqa: E402
 from .registry import Capabilities  # noqa: E402
 from .types import ScalePrediction, StereoOutput  # noqa: E402
+from . import predict  # noqa: E402  (a callable module: rsadapt.predict(model, left, right, *, tta=None))
 
 
 def adapt(model, **kwargs):
@@ -32,4 +33,4 @@ def save_pretrained(model, directory, **kwargs):
 
 __all__ = ["__version__", "create_model", "list_models", "is_model", "load_dataset", "model_entry",
            "ModelCard", "RsadaptError", "hookimpl", "list_plugins", "register_plugin", "reload_plugins",
-           "Capabilities", "StereoOutput", "ScalePrediction", "adapt", "save_pretrained"]
+           "Capabilities", "StereoOutput", "ScalePrediction", "adapt", "save_pretrained", "predict"]

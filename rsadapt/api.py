@@ -48,16 +48,51 @@ def check_disp_range(disp_range: Any, where: str = "disp_range") -> tuple[int, i
     return int(dmin_f), int(dmax_f)
 
 
+def check_tensor_inputs(module, args, kwargs=None, *, strict: bool = False) -> None:
+    """Forward pre-hook of every network rsadapt builds: numpy images (any non-tensor with ``strict``, as
+    the adapted model checks its two images) get a one-line error pointing to ``rsadapt.predict`` instead
+    of an AttributeError deep inside the network."""
+    import numpy as np
+    import torch
+
+    values = list(args) + list((kwargs or {}).values())
+    for value in values[:2]:
+        if isinstance(value, np.ndarray) or (strict and not isinstance(value, torch.Tensor)):
+            kind = f"{type(value).__module__}.{type(value).__name__}".removeprefix("builtins.")
+            raise RsadaptError(f"{type(module).__name__} takes torch tensors B×C×H×W, got {kind}; for numpy "
+                               f"images (H×W or H×W×C) use rsadapt.predict(model, left, right)")
+
+
+_warned_random: set[str] = set()
+
+
+def _warn_random_weights(name: str) -> None:
+    if name in _warned_random:
+        return
+    _warned_random.add(name)
+    import warnings
+
+    warnings.warn(f"rsadapt: warning: create_model({name!r}) without pretrained=True returns the architecture "
+                  f"with random weights; pass pretrained=True to load (and verify) the zoo weights",
+                  UserWarning, stacklevel=3)
+
+
 def create_model(name: str, *, disp_range=None, in_chans: int | None = None, pretrained: bool = False, **kwargs):
     """Build a network by architecture name, zoo tag (``arch.tag``) or ``local-dir:DIR``.
 
     For a bare architecture the network is returned as is (inputs already normalised; see
     ``rsadapt.adapt``). For a zoo tag / local dir the adapted model described by the card is rebuilt
-    and its weights loaded strictly when ``pretrained``.
+    and its weights loaded strictly when ``pretrained`` (without it the weights are random, and a
+    warning says so once per name).
     """
+    if not isinstance(name, str):
+        raise RsadaptError(f"create_model: name must be an architecture, zoo tag or local-dir:DIR string, "
+                           f"got {type(name).__name__} {name!r:.60}")
     if name.startswith("local-dir:") or "." in name or "/" in name:
         from . import zoo
 
+        if not pretrained:
+            _warn_random_weights(name)
         return zoo.load_model(name, pretrained=pretrained, disp_range=disp_range, in_chans=in_chans, **kwargs)
     entry = model_entry(name)
     caps = entry.capabilities
@@ -75,8 +110,12 @@ def create_model(name: str, *, disp_range=None, in_chans: int | None = None, pre
     params.update(kwargs)
     model = entry.build_factory()(disp_range=dr, in_chans=in_chans, **params)
     model.arch_name = name
-    model.arch_kwargs = dict(kwargs)
+    # A network may pin what it resolved itself (gwc_timm: the backbone it picked), so that the card
+    # built from ``arch_kwargs`` rebuilds the same network on a machine with other packages.
+    model.arch_kwargs = {**dict(kwargs), **dict(getattr(model, "resolved_arch_kwargs", None) or {})}
     model.capabilities = caps
+    if hasattr(model, "register_forward_pre_hook"):
+        model.register_forward_pre_hook(check_tensor_inputs, with_kwargs=True)
     return model
 
 

@@ -25,6 +25,9 @@ Memory is bounded by one row of tiles, independent of the scene height: windows 
 to the output (mapped one tile row at a time) and the output TIFF is written tile by tile from them.
 Pixels where the left image holds no data (all bands 0 or the file's nodata value) are written as
 nodata (−999).
+
+The module is callable: ``rsadapt.predict(model, left, right, *, tta=None)`` is the numpy API
+(:func:`rsadapt.numpy_api.predict`), an H×W float32 disparity of two H×W(×C) arrays.
 """
 from __future__ import annotations
 
@@ -423,3 +426,30 @@ def __getattr__(name: str):
 __all__ = ["TiledPredictor", "ArrayRaster", "tile_starts", "blend_weights", "data_mask", "scene_band_stats",
            "finite_or_zero", "count_nonfinite", "check_tiling", "check_cost_volume", "cost_volume_bytes",
            "model_divisor", "border_reach", "overlap_for_reach", "predict_scene", "predict_batch", "DEFAULT_TILE", "DEFAULT_OVERLAP", "OUTPUT_NODATA"]
+
+
+# -- ``rsadapt.predict(model, left, right)`` ---------------------------------------------------------------
+# This module is also the numpy API's entry point: ``rsadapt.predict`` is this module (an import of
+# ``rsadapt.predict`` would replace any function of that name on the package), made callable.
+import sys as _sys  # noqa: E402
+import types as _types  # noqa: E402
+
+
+class _CallableModule(_types.ModuleType):
+    def __call__(self, model, left, right, **kwargs):
+        """``rsadapt.predict(model, left, right, *, tta=None, ...)``: see :func:`rsadapt.numpy_api.predict`."""
+        from .numpy_api import predict as _predict
+
+        return _predict(model, left, right, **kwargs)
+
+
+def _signature():
+    import inspect
+
+    from .numpy_api import predict as _predict
+
+    return inspect.signature(_predict)
+
+
+_sys.modules[__name__].__class__ = _CallableModule
+__signature__ = _signature()

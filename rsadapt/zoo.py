@@ -1,8 +1,10 @@
 """The model zoo: ``<dir>/card.json`` + ``<dir>/model.safetensors`` per model, the directory named
 after the full name ``arch.tag``.
 
-Search path for a tag: the ``zoo/`` folder of the installation, then each folder of
-``RSADAPT_ZOO_PATH`` (``os.pathsep``-separated); ``local-dir:DIR`` (or any path) names a directory
+Search path for a tag: the built-in zoo (the ``zoo/`` folder of a source checkout, else the package
+data ``rsadapt/_zoo`` of an installed wheel, read with :mod:`importlib.resources`), then each folder of
+``RSADAPT_ZOO_PATH`` (``os.pathsep``-separated), then the user zoo (:func:`user_zoo_dir`, where
+``rsadapt zoo publish`` writes by default); ``local-dir:DIR`` (or any path) names a directory
 directly. The weights' sha256 and size are checked against the card *before* anything is loaded;
 loading is strict; the card's adapter settings are applied, so what comes back is a ``SatelliteModel``.
 """
@@ -26,15 +28,66 @@ LOCAL_PREFIX = "local-dir:"
 _STORAGE_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
-def builtin_zoo_dir() -> Path:
+PACKAGED_ZOO = "_zoo"  # package data folder of a wheel: rsadapt/_zoo/<arch.tag>/, rsadapt/_zoo/recipes/
+
+
+def _checkout_zoo_dir() -> Path | None:
+    """The repository's ``zoo/`` when rsadapt runs from a source checkout (editable install), else None."""
     import rsadapt
 
-    return Path(rsadapt.__file__).resolve().parents[1] / "zoo"
+    root = Path(rsadapt.__file__).resolve().parents[1]
+    if (root / "pyproject.toml").is_file() and (root / "zoo").is_dir():
+        return root / "zoo"
+    return None
+
+
+def _packaged_zoo_dir() -> Path:
+    """``rsadapt/_zoo`` inside the installed package (importlib.resources; file-system installs only)."""
+    from importlib import resources
+
+    folder = resources.files("rsadapt").joinpath(PACKAGED_ZOO)
+    if isinstance(folder, Path):
+        return folder
+    # A zip or other non-file-system importer: the zoo cannot be memory-mapped or hashed in place.
+    return Path(str(folder))
+
+
+def builtin_zoo_dir() -> Path:
+    """The zoo shipped with rsadapt: the checkout's ``zoo/`` (editable) or the wheel's package data."""
+    return _checkout_zoo_dir() or _packaged_zoo_dir()
+
+
+def user_zoo_dir() -> Path:
+    """Where ``rsadapt zoo publish`` writes by default: the first ``RSADAPT_ZOO_PATH`` entry, else the
+    platform's user data folder (``$XDG_DATA_HOME/rsadapt/zoo`` or ``~/.local/share/rsadapt/zoo`` on Linux,
+    ``~/Library/Application Support/rsadapt/zoo`` on macOS, ``%LOCALAPPDATA%\\rsadapt\\zoo`` on Windows).
+    Never the installation: site-packages is not the user's to write."""
+    entries = [p for p in os.environ.get(ZOO_PATH_ENV, "").split(os.pathsep) if p.strip()]
+    if entries:
+        return Path(entries[0]).expanduser()
+    return _platform_data_dir() / "zoo"
+
+
+def _platform_data_dir() -> Path:
+    import sys
+
+    home = Path.home()
+    if sys.platform.startswith("win"):
+        base = os.environ.get("LOCALAPPDATA") or os.environ.get("APPDATA") or str(home / "AppData" / "Local")
+        return Path(base) / "rsadapt"
+    if sys.platform == "darwin":
+        return home / "Library" / "Application Support" / "rsadapt"
+    xdg = os.environ.get("XDG_DATA_HOME", "").strip()
+    return (Path(xdg).expanduser() if xdg and Path(xdg).is_absolute() else home / ".local" / "share") / "rsadapt"
 
 
 def search_path() -> list[Path]:
+    """Built-in zoo, the ``RSADAPT_ZOO_PATH`` folders, then the user zoo when it exists (earlier wins)."""
     dirs = [builtin_zoo_dir()]
     dirs += [Path(p).expanduser() for p in os.environ.get(ZOO_PATH_ENV, "").split(os.pathsep) if p.strip()]
+    user = _platform_data_dir() / "zoo"
+    if user.is_dir() and user not in dirs:
+        dirs.append(user)
     return dirs
 
 
@@ -53,9 +106,10 @@ def _warn_missing_zoo_dir(root: Path) -> None:
 
 def _tag_dirs() -> dict[str, Path]:
     found: dict[str, Path] = {}
+    env = {str(Path(p).expanduser()) for p in os.environ.get(ZOO_PATH_ENV, "").split(os.pathsep) if p.strip()}
     for i, root in enumerate(search_path()):
         if not root.is_dir():
-            if i > 0:
+            if i > 0 and str(root) in env:  # only what the user named is worth a warning
                 _warn_missing_zoo_dir(root)
             continue
         for child in sorted(root.iterdir()):
@@ -230,4 +284,4 @@ def card_summary(card: ModelCard) -> dict[str, Any]:
 
 
 __all__ = ["search_path", "list_tags", "resolve", "verify_dir", "load_model", "save_pretrained", "check_state_dict",
-           "card_summary", "builtin_zoo_dir", "ZOO_PATH_ENV"]
+           "card_summary", "builtin_zoo_dir", "user_zoo_dir", "ZOO_PATH_ENV"]

@@ -10,6 +10,8 @@ CONES = SHARED / "data" / "middlebury-cones"
 REFERENCE = SHARED / "reference"
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The user zoo (~/.local/share/rsadapt/zoo) is on the zoo search path: keep the tester's own out of the tests.
+os.environ["XDG_DATA_HOME"] = str(Path(__import__("tempfile").mkdtemp(prefix="rsadapt-test-data-")))
 
 
 def require(path: Path) -> Path:

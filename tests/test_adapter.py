@@ -228,7 +228,7 @@ def test_stats_cli_on_shared_us3d(tmp_path, capsys):
     from rsadapt.cli.main import main
 
     out = tmp_path / "stats.json"
-    assert main(["stats", f"us3d:{US3D}", "--max-samples", "1", "--out", str(out), "--no-progress"]) == 0
+    assert main(["stats", f"us3d:{US3D}", "--max-samples", "1", "--out", str(out), "--quiet"]) == 0
     stats = Stats.load(out)
     ds = rsadapt.load_dataset(f"us3d:{US3D}")
     sample = ds[0]

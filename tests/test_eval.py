@@ -46,7 +46,7 @@ class PairList(torch.utils.data.Dataset):
 def test_eval_cli_json_schema_and_numbers_recomputed_from_saved_tiffs(tmp_path, us3d_dir):
     spec = f"us3d:{us3d_dir}?crop=96&limit=2"
     rc = main(["eval", "--model", "hmsmnet_tiny", "--disp-range", "-16", "16", "--normalization", "image",
-               "--dataset", spec, "--json", str(tmp_path / "r.json"), "--md", str(tmp_path / "r.md"),
+               "--dataset", spec, "--json-out", str(tmp_path / "r.json"), "--md", str(tmp_path / "r.md"),
                "--save-pred", str(tmp_path / "pred"), "--quiet"])
     assert rc == 0
     result = json.loads((tmp_path / "r.json").read_text())

@@ -115,3 +115,27 @@ def test_learns_a_known_positive_shift_on_real_texture(us3d_dir):
         err = (model(left, right).disparity - target)[..., 8:-8, 16:-16].abs()
     for i, d in enumerate(shifts):
         assert err[i].mean() < 1.5, (d, err[i].mean().item())
+
+
+def test_the_card_records_the_resolved_backbone_and_rebuilds_the_same_network_elsewhere(tmp_path, monkeypatch):
+    """gwc_timm's default backbone depends on whether timm imports: the card must pin the one used."""
+    import rsadapt_gwc_timm.model as gm
+
+    from rsadapt import zoo
+
+    monkeypatch.setattr(gm, "timm_available", lambda: False)
+    net = rsadapt.create_model("gwc_timm", disp_range=(0, 16))
+    assert net.backbone_name == "basic" and net.arch_kwargs == {"backbone": "basic"}
+    model = rsadapt.adapt(net, disp_range=(-8, 8), normalization="image")
+    assert model.card.arch_kwargs == {"backbone": "basic"}
+    rsadapt.save_pretrained(model, tmp_path / "gwc_timm.pinned")
+    # "elsewhere": timm imports there, so a bare `gwc_timm` would pick resnet18
+    monkeypatch.setattr(gm, "timm_available", lambda: True)
+    real_build = gm.build_backbone
+    monkeypatch.setattr(gm, "build_backbone", lambda name, *a: real_build("basic", *a)[:2] + (name != "basic",))
+    assert rsadapt.create_model("gwc_timm", disp_range=(0, 16)).arch_kwargs == {"backbone": "resnet18"}
+    loaded = zoo.load_model(f"local-dir:{tmp_path / 'gwc_timm.pinned'}", pretrained=True)
+    assert loaded.network.backbone_name == "basic"
+    # explicit choices (and the lite / tiny variants' fixed backbones) are recorded as given
+    assert rsadapt.create_model("gwc_timm", backbone="basic").arch_kwargs == {"backbone": "basic"}
+    assert rsadapt.create_model("gwc_timm_tiny").arch_kwargs == {}

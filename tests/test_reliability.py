@@ -72,7 +72,7 @@ def test_eval_on_a_dataset_with_nan_pixels_gives_finite_metrics_and_a_warning(tm
     write_tiff(root / "right" / "a.tif", right)
     write_disparity_tiff(root / "disp" / "a.tif", np.full((64, 64), 2.0, np.float32))
     out = tmp_path / "r.json"
-    assert main(["eval", *TINY, "--dataset", f"folder:{root}", "--json", str(out), "--quiet"]) == 0
+    assert main(["eval", *TINY, "--dataset", f"folder:{root}", "--json-out", str(out), "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "rsadapt: warning:" in err and "5 NaN/Inf input pixel(s)" in err
     ds = next(iter(json.loads(out.read_text())["datasets"].values()))
@@ -182,7 +182,7 @@ def test_eval_json_into_a_read_only_folder_fails_before_evaluating(scene, monkey
 
     _read_only(monkeypatch, scene / "ro")
     monkeypatch.setattr(ev, "evaluate", lambda *a, **k: pytest.fail("evaluated before checking --json"))
-    rc = main(["eval", *TINY, "--dataset", "synth:rural:1:0?size=32", "--json", str(scene / "ro" / "r.json")])
+    rc = main(["eval", *TINY, "--dataset", "synth:rural:1:0?size=32", "--json-out", str(scene / "ro" / "r.json")])
     assert rc == 2 and "--json" in _one_error(capsys.readouterr().err)
 
 

@@ -12,7 +12,8 @@ CAPABILITIES = Capabilities(signed_range=False, divisor=16, range_divisor=4, ban
                             default_range=(0, 64))
 
 _VARIANTS = {
-    "gwc_timm": "GwcNet-style net on a timm features_only backbone (resnet18; built-in one without timm)",
+    "gwc_timm": "GwcNet-style net on a timm features_only backbone (resnet18; built-in one without timm; "
+                "the card records the one used)",
     "gwc_timm_lite": "gwc_timm with the built-in backbone at ~1/4 width, trainable on 2 CPU cores",
     "gwc_timm_tiny": "gwc_timm, tiny built-in backbone (tests)",
 }

@@ -82,6 +82,9 @@ class GwcTimm(nn.Module):
         self.disp_range = check_positive_range(disp_range)
         self.in_chans = in_chans
         self.backbone_name = backbone or ("resnet18" if timm_available() else BUILTIN_BACKBONE)
+        # The default depends on whether timm imports here: rsadapt.create_model records the resolved
+        # name in arch_kwargs (hence in the card), so the card rebuilds this very network elsewhere.
+        self.resolved_arch_kwargs = {} if backbone else {"backbone": self.backbone_name}
         self.backbone, info, self.timm_backbone = build_backbone(self.backbone_name, in_chans, backbone_width,
                                                                  pretrained_backbone)
         try:

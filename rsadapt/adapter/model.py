@@ -57,10 +57,14 @@ class SatelliteModel(nn.Module):
         """Right-view disparity by the mirror trick: with L' = flip(R), R' = flip(L), a pixel x' of L'
         at x' − d' in R' is the right pixel x = W−1−x' found at x + d' in the left image, so
         d_r = flip(d') with no sign change and the same range as the left view."""
+        self._check_inputs(left, right)
         out = self.forward(torch.flip(right, dims=[-1]), torch.flip(left, dims=[-1]))
         return flip_output(out)
 
     def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
+        from ..api import check_tensor_inputs
+
+        check_tensor_inputs(self, (left, right), strict=True)
         if left.dim() != 4 or right.shape != left.shape:
             raise RsadaptError(f"left and right must be B×C×H×W of one shape, got {tuple(left.shape)} and "
                                f"{tuple(right.shape)}")

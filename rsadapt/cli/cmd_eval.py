@@ -19,7 +19,10 @@ def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a model on datasets (EPE, D1, bad-x, RMSE)")
     add_model_arguments(p)
     p.add_argument("--dataset", action="append", required=True, metavar="SPEC", help="dataset spec (repeatable)")
-    p.add_argument("--json", metavar="OUT", help="write the full result as JSON")
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="OUT",
+                   help="print the full result as JSON on stdout instead of the tables (`--json OUT` is a "
+                        "deprecated spelling of --json-out OUT)")
+    p.add_argument("--json-out", metavar="OUT", help="write the full result as JSON to OUT")
     p.add_argument("--md", metavar="OUT", help="write a Markdown report")
     p.add_argument("--save-pred", metavar="DIR", help="write float32 TIFF predictions and PNG panels")
     p.add_argument("--max-samples", type=int, metavar="N", help="evaluate the first N samples of each dataset")
@@ -45,11 +48,21 @@ def run(args) -> int:
 
     check_tile_arguments(args.tile, args.overlap)
     check_device(args.device)
+    print_json = args.json == "-"
+    json_out, json_flag = args.json_out, "--json-out"
+    if args.json not in (None, "-"):
+        from .common import deprecated_alias
+
+        if json_out:
+            raise RsadaptError(f"eval: --json {args.json} and --json-out {json_out} both name a JSON file; "
+                               f"give --json-out only")
+        deprecated_alias(f"eval --json {args.json}", f"--json-out {args.json}")
+        json_out, json_flag = args.json, "--json"
     # unwritable reports fail now, not after the whole evaluation
-    if args.json:
-        check_output(args.json, what="--json")
+    if json_out:
+        check_output(json_out, what=json_flag)
     if args.md:
-        check_output(args.md, inputs=(args.json,), what="--md")
+        check_output(args.md, inputs=(json_out,), what="--md")
     if args.save_pred:
         ensure_folder(Path(args.save_pred), "--save-pred")
     from ..tta import parse_steps
@@ -63,12 +76,16 @@ def run(args) -> int:
                       device=args.device, tile=args.tile, overlap=args.overlap,
                       progress=False if args.quiet else None, name=args.model, tta=args.tta or ())
     result["datasets"] = dict(zip([n for n, _ in datasets], result["datasets"].values()))
-    for name, ds in result["datasets"].items():
-        print(f"== {name}  ({ds['n_images']} images, {ds['n_pixels']} px, {ds['seconds_per_image']:.3f} s/img)")
-        print(format_metrics(ds))
+    text = json.dumps(json_ready(result), indent=2) + "\n"
+    if print_json:
+        print(text, end="")
+    else:
+        for name, ds in result["datasets"].items():
+            print(f"== {name}  ({ds['n_images']} images, {ds['n_pixels']} px, {ds['seconds_per_image']:.3f} s/img)")
+            print(format_metrics(ds))
     with OutputSet() as outputs:  # both reports appear together, or neither
-        if args.json:
-            outputs.stage_bytes(args.json, (json.dumps(json_ready(result), indent=2) + "\n").encode(), "--json")
+        if json_out:
+            outputs.stage_bytes(json_out, text.encode(), json_flag)
         if args.md:
             outputs.stage_bytes(args.md, markdown_report(result).encode(), "--md")
         outputs.commit()

@@ -11,7 +11,8 @@ def register(sub) -> None:
     p.add_argument("--nodata", type=float, default=None, help="image nodata value to exclude (besides black borders)")
     p.add_argument("--max-samples", type=int, default=None, help="use only the first N pairs")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (shown when stderr is a terminal)")
+    p.add_argument("--no-progress", action="store_true", help="deprecated alias of --quiet")
     p.set_defaults(func=run)
 
 
@@ -19,9 +20,13 @@ def run(args) -> int:
     from ..adapter import compute_stats
     from ..api import load_dataset
 
+    from .common import deprecated_alias, show_progress
+
+    if args.no_progress:
+        deprecated_alias("stats --no-progress", "--quiet")
     dataset = load_dataset(args.spec)
     stats = compute_stats(dataset, nodata=args.nodata, max_samples=args.max_samples,
-                          progress=not args.no_progress, source=args.spec)
+                          progress=show_progress(args.quiet or args.no_progress), source=args.spec)
     if args.out:
         stats.save(args.out)
     if args.json:

@@ -17,6 +17,7 @@ def register(sub) -> None:
     p.add_argument("--season", action="store_true", help="dry vegetation in the right view")
     p.add_argument("--cars", type=float, default=0.0, help="cars move up to this many metres between views")
     p.add_argument("--no-msi", action="store_true", help="skip the _MSI files of multispectral sensors")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (shown when stderr is a terminal)")
     p.set_defaults(func=run)
 
 
@@ -36,9 +37,15 @@ def run(args) -> int:
     from ..utils import ensure_folder
 
     ensure_folder(Path(args.out), "--out")  # a file or an unwritable place fails before any generation
+    from tqdm.auto import tqdm
+
+    from .common import show_progress
+
     start = time.perf_counter()
-    write_us3d(args.out, region=region, sensor=sensor, n=args.n, size=args.size, seed=args.seed,
-               realism=Realism(args.gain, args.gamma, args.season, args.cars), msi=not args.no_msi)
+    with tqdm(total=args.n, desc="synth", unit="pair", disable=not show_progress(args.quiet)) as bar:
+        write_us3d(args.out, region=region, sensor=sensor, n=args.n, size=args.size, seed=args.seed,
+                   realism=Realism(args.gain, args.gamma, args.season, args.cars), msi=not args.no_msi,
+                   progress=lambda done, total: bar.update(done - bar.n))
     elapsed = time.perf_counter() - start
     print(f"wrote {args.n} pairs ({args.size}x{args.size}, {region}"
           f"{'+' + sensor if sensor else ''}) to {args.out} in {elapsed:.1f} s; open with us3d:{args.out}")

@@ -12,7 +12,11 @@ import os
 def register(sub) -> None:
     p = sub.add_parser("train", help="train or fine-tune a model (supervised / unsupervised, consistency early stop)",
                        description="Train per a JSON config; the resolved config, checkpoints, metrics.jsonl/csv, "
-                                   "curves.png, best.safetensors and the zoo-ready final/ go to RUN_DIR.")
+                                   "curves.png, best.safetensors and the zoo-ready final/ go to RUN_DIR.",
+                       epilog="Data-parallel on several processes (gloo on CPU, nccl on GPU; only rank 0 writes "
+                              "and prints): torchrun --nproc_per_node=N -m rsadapt train --config CONFIG.json "
+                              "--out RUN_DIR. The config's batch size is the global one, split over the processes (it must "
+                              "be a multiple of N); BatchNorm statistics stay per process.")
     p.add_argument("--config", metavar="CONFIG.json", help="training config (optional with --resume: "
                                                             "RUN_DIR/config.json is used)")
     p.add_argument("--out", metavar="RUN_DIR", help="run directory")

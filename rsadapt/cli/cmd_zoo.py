@@ -1,4 +1,4 @@
-"""``rsadapt zoo list [--json] | info TAG | verify [TAG ...]``: the model zoo."""
+"""``rsadapt zoo list [--json] | info TAG | verify [TAG ...] [--json] | publish SRC --tag T``: the model zoo."""
 from __future__ import annotations
 
 import json
@@ -13,15 +13,18 @@ def register(sub) -> None:
     info.add_argument("tag", help="arch.tag, local-dir:DIR or a directory")
     ver = zsub.add_parser("verify", help="check the sha256 of every (or the named) zoo model")
     ver.add_argument("tags", nargs="*", help="tags to verify (default: all)")
+    ver.add_argument("--json", action="store_true", help="print one JSON row per model instead of the lines")
     pub = zsub.add_parser("publish", help="store a trained model (RUN/final) in a zoo folder with measured metrics")
     pub.add_argument("source", help="trained model directory (e.g. RUN_DIR/final)")
     pub.add_argument("--tag", required=True, help="tag: the model becomes ARCH.TAG")
-    pub.add_argument("--zoo", default=None, help="zoo folder (default: the installation's zoo/)")
+    pub.add_argument("--zoo", default=None, help="zoo folder (default: the user zoo, the first $RSADAPT_ZOO_PATH "
+                                                 "entry or ~/.local/share/rsadapt/zoo; never the installation)")
     pub.add_argument("--dataset", action="append", default=[], help="dataset spec to evaluate (repeatable)")
     pub.add_argument("--dtype", default="float16", choices=("float32", "float16", "bfloat16"))
     pub.add_argument("--manner", default=None, help="override training.manner (e.g. pretrain)")
     pub.add_argument("--recipe", default=None, help="recipe file recorded in the card")
     pub.add_argument("--max-samples", type=int, default=None)
+    pub.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run, _zoo_parser=p)
 
 
@@ -37,8 +40,13 @@ def run(args) -> int:
             try:
                 row = zoo.card_summary(ModelCard.load(directory / zoo.CARD_FILE))
             except RsadaptError as exc:
-                row = {"name": tag, "error": str(exc)}
-            rows.append({**row, "path": str(directory)})
+                row = {"error": str(exc)}
+            # A model is named (and loaded) by its folder; a card naming itself otherwise is only noted.
+            card_name = row.pop("name", tag)
+            row = {"name": tag, **row, "path": str(directory)}
+            if card_name != tag:
+                row["card_name"] = card_name
+            rows.append(row)
         if args.json:
             print(json.dumps(rows, indent=2))
             return 0
@@ -51,8 +59,9 @@ def run(args) -> int:
                 print(f"{r['name']:<28} INVALID: {r['error']}")
                 continue
             rng = f"[{r['disp_range'][0]}, {r['disp_range'][1]})"
+            note = f"  (card says {r['card_name']})" if "card_name" in r else ""
             print(f"{r['name']:<28} {rng:<12} {r['in_chans']:>5} {r['range_strategy']:<8} {r['normalization']:<8} "
-                  f"{r['manner']:<12} {r['size'] / 1e6:>6.2f}")
+                  f"{r['manner']:<12} {r['size'] / 1e6:>6.2f}{note}")
         return 0
     if args.zoo_cmd == "info":
         directory = zoo.resolve(args.tag)
@@ -60,23 +69,31 @@ def run(args) -> int:
         return 0
     if args.zoo_cmd == "verify":
         tags = args.tags or zoo.list_tags()
-        failed = []
+        failed, rows = [], []
         for tag in tags:
             try:
                 card = zoo.verify_dir(zoo.resolve(tag))
-                print(f"ok      {tag}  sha256 {card.weights.sha256[:16]}…  {card.weights.size} bytes")
+                rows.append({"name": tag, "ok": True, "sha256": card.weights.sha256, "size": card.weights.size})
+                if not args.json:
+                    print(f"ok      {tag}  sha256 {card.weights.sha256[:16]}…  {card.weights.size} bytes")
             except RsadaptError as exc:
                 failed.append(tag)
-                print(f"FAILED  {tag}: {exc}")
+                rows.append({"name": tag, "ok": False, "error": str(exc)})
+                if not args.json:
+                    print(f"FAILED  {tag}: {exc}")
+        if args.json:
+            print(json.dumps(rows, indent=2))
         if failed:
             raise RsadaptError(f"zoo verify: {len(failed)} of {len(tags)} models failed: {', '.join(failed)}")
-        print(f"{len(tags)} model(s) verified")
+        if not args.json:
+            print(f"{len(tags)} model(s) verified")
         return 0
     if args.zoo_cmd == "publish":
         from ..zoo_publish import publish
 
-        target = publish(args.source, args.zoo or zoo.builtin_zoo_dir(), tag=args.tag, datasets=args.dataset,
-                         dtype=args.dtype, manner=args.manner, recipe=args.recipe, max_samples=args.max_samples)
+        target = publish(args.source, args.zoo or zoo.user_zoo_dir(), tag=args.tag, datasets=args.dataset,
+                         dtype=args.dtype, manner=args.manner, recipe=args.recipe, max_samples=args.max_samples,
+                         progress=False if args.quiet else None)
         print(target)
         return 0
     args._zoo_parser.print_help()

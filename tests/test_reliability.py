@@ -58,7 +58,15 @@ def test_nan_and_inf_pixels_are_nodata_pixel_by_pixel(tmp_path, capsys):
     assert hole.sum() == 3 and hole[5, 7] and hole[20, 30] and hole[40, 50]
     assert np.isfinite(clean).all()
     # far from the bad pixels the prediction is the clean one (the network never saw a NaN)
-    assert np.abs(got[:, 80:] - clean[:, 80:]).max() < 0.5
+    # a bad pixel is treated exactly as a nodata pixel (all bands 0): same prediction everywhere
+    zeroed = left.copy()
+    zeroed[5, 7], zeroed[20, 30], zeroed[40, 50] = 0, 0, 0
+    write_tiff(tmp_path / "Lzero.tif", zeroed)
+    assert main(P + ["--left", str(tmp_path / "Lzero.tif"), "--right", str(tmp_path / "R.tif"),
+                     "--out", str(tmp_path / "zero.tif")]) == 0
+    as_nodata = read_disparity(tmp_path / "zero.tif")
+    assert np.array_equal(np.isnan(as_nodata), hole)
+    assert np.allclose(got[~hole], as_nodata[~hole], atol=1e-4)
 
 
 def test_eval_on_a_dataset_with_nan_pixels_gives_finite_metrics_and_a_warning(tmp_path, capsys):

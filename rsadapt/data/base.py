@@ -207,6 +207,27 @@ class StereoDataset(torch.utils.data.Dataset):
         raise RsadaptError(f"{self.spec}: every sample is entirely nodata")
 
 
+class GeneratedDataset(StereoDataset):
+    """A dataset whose samples are generated from an index (seed + index), not read from records:
+    ``indices`` are the sample numbers; a subset keeps the numbers it selects."""
+
+    def __init__(self, count: int, **kwargs) -> None:
+        super().__init__([], **kwargs)
+        self.indices = list(range(count))
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def subset(self, indices):
+        view = super().subset([])
+        view.indices = [self.indices[i] for i in indices]
+        return view
+
+    @property
+    def has_disparity(self) -> bool:
+        return self.gt and len(self) > 0
+
+
 def nodata_value(value, where: str):
     """Parse a nodata option: a number, ``inf``/``-inf``, ``nan`` or ``none``."""
     if value is None or isinstance(value, (int, float)):

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from ..errors import RsadaptError
-from .base import StereoDataset
+from .base import GeneratedDataset
 from .synth.presets import REGIONS
 from .synth.render import cast_shadows, visible_surface
 from .synth.scene import fbm, make_scene
@@ -196,30 +196,17 @@ def _chw(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(np.moveaxis(a.astype(np.float32), -1, 0)))
 
 
-class RealTextureDataset(StereoDataset):
+class RealTextureDataset(GeneratedDataset):
     """Pairs warped from real images (see the module docstring); sample i is a function of seed + i."""
 
     def __init__(self, sources: list[_Source], count: int, seed: int, *, size: int, spec: str,
                  field: str = "mix", max_disp: float = 40.0, vshift: float = 1.5, real: float = 0.0,
                  radiometry: bool = True, gt: bool = True) -> None:
-        super().__init__([], kind="realtex", spec=spec, nodata=None, gt=gt)
+        super().__init__(count, kind="realtex", spec=spec, nodata=None, gt=gt)
         self.sources, self.seed, self.size = sources, seed, size
         self.field, self.max_disp, self.vshift, self.real = field, float(max_disp), float(vshift), float(real)
         self.radiometry = radiometry
-        self.indices = list(range(count))
         self._probe = (sources[0].image.shape[2], sources[0].bit_depth)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def subset(self, indices):
-        view = super().subset([])
-        view.indices = [self.indices[i] for i in indices]
-        return view
-
-    @property
-    def has_disparity(self) -> bool:
-        return self.gt and len(self) > 0
 
     def domains(self):
         return [("realtex", "real")] * len(self)

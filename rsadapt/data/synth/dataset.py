@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from ...errors import RsadaptError
-from ..base import StereoDataset, parse_band_selection
+from ..base import GeneratedDataset, parse_band_selection
 from .generator import Realism, generate_pair, pick_region_sensor
 from .presets import REGIONS, SENSORS, n_bands, resolve_preset, sensor_with
 
@@ -17,31 +17,18 @@ def _chw(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(np.moveaxis(a.astype(np.float32), -1, 0)))
 
 
-class SynthDataset(StereoDataset):
+class SynthDataset(GeneratedDataset):
     """Procedural satellite pairs with exact left/right disparity and occlusion masks."""
 
     def __init__(self, region: str, sensor: str | None, count: int, seed: int, *, size: int, spec: str,
                  realism: Realism, sensor_changes: dict, bands=None, msi: bool = False,
                  cache: bool = False) -> None:
-        super().__init__([], kind="synth", spec=spec, nodata=None, bands=bands)
+        super().__init__(count, kind="synth", spec=spec, nodata=None, bands=bands)
         self.msi = msi
         # Training revisits every pair each epoch: keep generated pairs (keyed by seed) when asked.
         self._cache: dict[int, dict] | None = {} if cache else None
         self.region, self.sensor_name, self.seed, self.size = region, sensor, seed, size
         self.realism, self.sensor_changes = realism, sensor_changes
-        self.indices = list(range(count))
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def subset(self, indices):
-        view = super().subset([])
-        view.indices = [self.indices[i] for i in indices]
-        return view
-
-    @property
-    def has_disparity(self) -> bool:
-        return self.gt and len(self) > 0
 
     def _domain(self, i: int) -> tuple[str, str]:
         region, sensor = pick_region_sensor(self.region, self.sensor_name, self.seed + self.indices[i])

@@ -270,15 +270,9 @@ PLUGIN_SOURCES = {
 
 
 def _install_site(tmp_path: Path, kind: str) -> Path:
-    module, entry, source = PLUGIN_SOURCES[kind]
-    site = tmp_path / f"site_{kind}"
-    site.mkdir()
-    (site / f"{module}.py").write_text(source)
-    info = site / f"{module}-1.0.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module}\nVersion: 1.0\n")
-    (info / "entry_points.txt").write_text(f"[rsadapt]\n{entry} = {module}\n")
-    return site
+    from plugin_site import plugin_site
+
+    return plugin_site(tmp_path, *PLUGIN_SOURCES[kind])
 
 
 def test_the_table_is_large_and_covers_every_verb():

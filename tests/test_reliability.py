@@ -226,14 +226,9 @@ def test_batch_with_duplicate_stems_writes_nothing(tmp_path, capsys):
 
 # -- 13 / 14. plugins --------------------------------------------------------------------------------------
 def _site(tmp_path: Path, module: str, entry: str, source: str) -> Path:
-    site = tmp_path / f"site_{module}"
-    site.mkdir()
-    (site / f"{module}.py").write_text(source)
-    info = site / f"{module}-1.0.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module}\nVersion: 1.0\n")
-    (info / "entry_points.txt").write_text(f"[rsadapt]\n{entry} = {module}\n")
-    return site
+    from plugin_site import plugin_site
+
+    return plugin_site(tmp_path, module, entry, source)
 
 
 @pytest.fixture

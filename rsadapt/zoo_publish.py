@@ -46,5 +46,8 @@ def publish(source: str | Path, zoo_dir: str | Path, *, tag: str, datasets: Sequ
 
 
 def _history_summary(metrics: dict[str, Any]) -> dict[str, Any]:
-    """Keep the training run's own validation record (selected step, val metrics) under one key."""
+    """Keep the training run's own validation record (selected step, val metrics) under one key; a
+    model published before (a zoo folder as the source) already has it under ``train_history``."""
+    if isinstance(metrics.get("train_history"), dict):
+        return metrics["train_history"]
     return {k: v for k, v in metrics.items() if not str(k).startswith("test")}

@@ -43,3 +43,13 @@ def test_publish_refuses_a_foreign_folder(trained_dir, tmp_path, capsys):
     assert main(["zoo", "publish", str(trained_dir), "--tag", "unit", "--zoo", str(tmp_path / "zoo")]) == 2
     assert "is not a zoo model folder" in capsys.readouterr().err
     assert (tmp_path / "zoo" / "hmsmnet_tiny.unit" / "notes.txt").read_text() == "mine"
+
+
+def test_republishing_a_zoo_model_keeps_its_training_record_flat(tmp_path):
+    from rsadapt.zoo_publish import publish
+
+    model = rsadapt.adapt("hmsmnet_tiny", disp_range=(-16, 16), normalization="image")
+    first = publish(rsadapt.save_pretrained(model, tmp_path / "run_final"), tmp_path / "zoo1", tag="a")
+    record = rsadapt.ModelCard.load(first / "card.json").metrics["train_history"]
+    again = publish(first, tmp_path / "zoo2", tag="a")
+    assert rsadapt.ModelCard.load(again / "card.json").metrics["train_history"] == record

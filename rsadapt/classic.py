@@ -114,11 +114,12 @@ def census(gray: np.ndarray, radius: int = 3) -> np.ndarray:
 
 def vertical_offset(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, search: float = 2.0,
                     step: float = 0.25, bit_depth: int = 8, radius: int = 3,
-                    max_size: int | None = None, offset: float = 0.0) -> tuple[float, dict[float, float]]:
+                    max_size: int | None = None, offsets=None) -> tuple[float, dict[float, float]]:
     """The vertical shift dy (rows; the right image's content sits dy rows lower) that minimises the mean
     census Hamming distance between the left image and the right image sampled at (x − d, y + dy) under
     ``disparity`` (a prediction or a ground truth; NaN ignored). Returns (best dy, {dy: cost}).
-    ``max_size`` measures on a central window of at most that many rows and columns (faster)."""
+    ``max_size`` measures on a central window of at most that many rows and columns (faster);
+    ``offsets`` replaces the ``[-search, search]`` grid by the given shifts."""
     if max_size is not None and max(disparity.shape) > max_size:
         h0, w0 = disparity.shape
         t, l0 = max(0, (h0 - max_size) // 2), max(0, (w0 - max_size) // 2)
@@ -133,7 +134,8 @@ def vertical_offset(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, 
     ok = np.isfinite(d)
     xs = np.arange(w, dtype=np.float32)[None].repeat(h, 0) - np.nan_to_num(d)
     costs: dict[float, float] = {}
-    for dy in offset + np.arange(-search, search + 1e-6, step):
+    grid = np.arange(-search, search + 1e-6, step) if offsets is None else np.asarray(list(offsets), np.float64)
+    for dy in grid:
         ys = np.arange(h, dtype=np.float32)[:, None].repeat(w, 1) + np.float32(dy)
         warped = cv2.remap(r8, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         cr = census(warped, radius)
@@ -149,9 +151,6 @@ def estimate_vertical_offset(left: np.ndarray, right: np.ndarray, disparity: np.
     """Coarse (0.5 row) then fine (0.125 row) search of :func:`vertical_offset`."""
     coarse, _ = vertical_offset(left, right, disparity, search=search, step=0.5, bit_depth=bit_depth,
                                 max_size=max_size)
-    fine: dict[float, float] = {}
-    for dy in np.arange(coarse - 0.375, coarse + 0.376, 0.125):
-        _, cost = vertical_offset(left, right, disparity, search=0.0, step=1.0, bit_depth=bit_depth,
-                                  max_size=max_size, offset=float(dy))
-        fine.update(cost)
-    return min(fine, key=fine.get)
+    best, _ = vertical_offset(left, right, disparity, bit_depth=bit_depth, max_size=max_size,
+                              offsets=np.arange(coarse - 0.375, coarse + 0.376, 0.125))
+    return best

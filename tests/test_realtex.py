@@ -108,7 +108,7 @@ def test_realtex_dataset_pairs_are_exact_and_flip_keeps_signs(tmp_path):
     s = ds[0]
     assert s["left"].shape == (3, 64, 64) and s["disp"].shape == (1, 64, 64)
     d = s["disp"][0].numpy()
-    assert np.abs(d).max() <= 12 and (d < 0).any() or (d > 0).any()
+    assert np.abs(d).max() <= 12 and np.isfinite(d).all() and d.std() > 0.1
     # deterministic in the seed
     assert torch.equal(ds[0]["right"], s["right"])
     # the right view is the left warped by the ground truth (no radiometry, no offset)
@@ -162,7 +162,9 @@ def test_exclude_removes_the_scored_tile_from_every_source():
     assert fields == {"synth", "gt", "real"}
     # a real crop carries the sparse LiDAR (nodata as NaN), a warped one a dense exact field
     real = next(ds[i] for i in range(len(ds)) if ds[i]["meta"]["field"] == "real")
-    assert not real["valid"].all() or torch.isfinite(real["disp"]).all()
+    assert torch.equal(real["valid"], torch.isfinite(real["disp"])) and real["valid"].float().mean() >= 0.25
+    warped = next(ds[i] for i in range(len(ds)) if ds[i]["meta"]["field"] != "real")
+    assert warped["valid"].all() and torch.isfinite(warped["disp"]).all()
 
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data/us3d-jax not present")

@@ -190,6 +190,14 @@ class _Source:
     def __init__(self, ident: str, image: np.ndarray, right: np.ndarray | None, disp: np.ndarray | None,
                  bit_depth: int) -> None:
         self.id, self.image, self.right, self.disp, self.bit_depth = ident, image, right, disp, bit_depth
+        self._filled: np.ndarray | None = None
+
+    @property
+    def filled(self) -> np.ndarray:
+        """The ground truth with its holes filled (computed once: every crop of the source reuses it)."""
+        if self._filled is None:
+            self._filled = fill_nearest(self.disp)
+        return self._filled
 
 
 def _chw(a: np.ndarray) -> torch.Tensor:
@@ -283,10 +291,10 @@ class RealTextureDataset(GeneratedDataset):
             disp = src.disp[box]
             if np.isfinite(disp).mean() >= 0.25:
                 break
-        # an approximate right-view disparity: the left LiDAR disparity warped z-ordered (so flips work)
-        warped = forward_warp(fill_nearest(src.disp)[box][..., None], fill_nearest(src.disp)[box])
-        holes = forward_warp(np.isfinite(disp).astype(np.float32)[..., None], fill_nearest(src.disp)[box])
-        disp_right = np.where(holes["right"][..., 0] > 0.99, warped["disp_right"], np.nan).astype(np.float32)
+        # an approximate right-view disparity: the left LiDAR disparity warped z-ordered (so flips work);
+        # warping the validity mask along says which right pixels come from a LiDAR sample
+        warped = forward_warp(np.isfinite(disp).astype(np.float32)[..., None], src.filled[box])
+        disp_right = np.where(warped["right"][..., 0] > 0.99, warped["disp_right"], np.nan).astype(np.float32)
         sample = {"left": _chw(src.image[box]), "right": _chw(src.right[box])}
         if self.gt:
             sample["disp"] = torch.from_numpy(np.ascontiguousarray(disp))[None]

@@ -116,7 +116,6 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     from . import zoo
     from .card import ModelCard
     from .api import load_dataset
-    from .losses.consistency import dataset_consistency_error
     from .train import run_training
 
     plan = plan or AdaptPlan()
@@ -135,9 +134,7 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     ids, shifts = write_sources(target, model, out / "sources", max_pairs=plan.max_pairs, quiet=quiet)
     # CE on the real pairs as re-aligned (the ones the model is adapted to; the pseudo labels are ignored)
     val_spec = f"us3d:{(out / 'sources').resolve()}?gt=0&crop={plan.val_crop}"
-    val = load_dataset(val_spec)
-    ce_before = dataset_consistency_error(model, val)
-    _say(f"adapt: {tag}, {len(ids)} target pair(s); CE before {ce_before:.3f}", quiet)
+    _say(f"adapt: {tag}, {len(ids)} target pair(s); training (the CE of step 0 is the start model's)", quiet)
     train_spec = (f"realtex:{(out / 'sources').resolve()}:100000:{plan.seed}?size={plan.crop}&field=mix"
                   f"&real={plan.real:g}&max_disp={max_disp:g}&vshift=1.5")
     config = {
@@ -158,6 +155,8 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     if result.final_dir and Path(result.final_dir).exists():
         Path(result.final_dir).rename(final)
     history = [h for h in result.history if h.get("ce") is not None]
+    # the trainer evaluates the start model first (eval_at_start): its CE is the "before"
+    ce_before = history[0]["ce"] if history and history[0]["step"] == 0 else float("nan")
     ce_after = min(h["ce"] for h in history) if history else float("nan")
     seconds = time.time() - t0
     report = {"model": tag, "dataset": dataset_spec, "pairs": ids, "vertical_offsets": shifts,

@@ -51,6 +51,8 @@ def test_adapt_writes_a_loadable_model_and_a_true_report(target, start_model, tm
     ce = dataset_consistency_error(model, val)
     assert ce == pytest.approx(report["ce_after"], rel=1e-4)  # the kept weights are the lowest-CE ones
     assert report["ce_after"] == pytest.approx(min(c for _, c in report["ce_curve"]))
+    start = zoo.load_model(f"local-dir:{start_model}", pretrained=True).eval()
+    assert report["ce_before"] == pytest.approx(dataset_consistency_error(start, val), rel=1e-4)
     # the pseudo fields are the start model's consistent, filled prediction: finite everywhere
     pseudo = rsadapt.io.read_disparity(out / "sources" / f"{report['pairs'][0]}_LEFT_DSP.tif", None)
     assert pseudo.shape == (128, 128) and 0 < np.isfinite(pseudo).mean() <= 1  # consistent pixels only

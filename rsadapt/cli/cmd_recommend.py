@@ -1,0 +1,76 @@
+"""``rsadapt recommend --target SPEC (--zoo [TAG ...] | --candidates SPEC ...)``: choose a model or a
+training set for an unlabelled target (no ground truth is read)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import RsadaptError
+
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("recommend", help="rank zoo models or candidate training sets for an unlabelled target")
+    p.add_argument("--target", required=True, help="the target pairs: a dataset spec (folder:DIR, us3d:DIR, ...)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--zoo", nargs="*", metavar="TAG",
+                       help="rank zoo models (all of them, or these tags) by CE, census residual and range bounds")
+    which.add_argument("--candidates", nargs="+", metavar="SPEC",
+                       help="rank candidate training sets by their domain distance to the target")
+    p.add_argument("--json", metavar="OUT", help="write the ranking as JSON here")
+    p.add_argument("--plot", metavar="OUT", help="write a plot (.png/.svg/.pdf): distance vs score")
+    p.add_argument("--max-pairs", type=int, default=8, help="pairs read per dataset (default 8)")
+    p.add_argument("--crop", type=int, default=512,
+                   help="--zoo: centre crop (px) the models are scored on; 0: whole images (default 512)")
+    p.add_argument("--encoder", default="auto",
+                   help="fixed encoder of the domain distance: auto (timm if available, else the zoo's "
+                        "hmsmnet_lite.synth features), timm, none, or a zoo tag")
+    p.add_argument("--search-range", type=int, nargs=2, metavar=("DMIN", "DMAX"), default=(-64, 64),
+                   help="SGBM disparity search range of the descriptors (default -64 64)")
+    p.add_argument("--no-distance", action="store_true", help="--zoo: skip the training-set distance column")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=run)
+
+
+def _check_out(path: str | None, flag: str, suffixes=None) -> None:
+    if path is None:
+        return
+    out = Path(path)
+    if not out.parent.exists():
+        raise RsadaptError(f"{flag} {path}: folder {out.parent} does not exist")
+    if out.is_dir():
+        raise RsadaptError(f"{flag} {path} is a folder; give a file name")
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise RsadaptError(f"{flag} {path}: unknown image type {out.suffix or '(none)'!r} "
+                           f"(use {', '.join(suffixes)})")
+
+
+def run(args) -> int:
+    from ..recommend import recommend_models, recommend_training_sets
+    from ..recommend.report import table, write_json, write_plot
+
+    if args.max_pairs < 1:
+        raise RsadaptError(f"--max-pairs {args.max_pairs} must be ≥ 1")
+    dmin, dmax = args.search_range
+    if dmax <= dmin:
+        raise RsadaptError(f"--search-range {dmin} {dmax}: DMAX must exceed DMIN")
+    _check_out(args.json, "--json")
+    _check_out(args.plot, "--plot", PLOT_SUFFIXES)
+    if args.zoo is not None:
+        rec = recommend_models(args.target, args.zoo, max_pairs=args.max_pairs, crop=args.crop or None,
+                               encoder=args.encoder, distance=not args.no_distance,
+                               search_range=(dmin, dmax), quiet=args.quiet)
+    else:
+        rec = recommend_training_sets(args.target, args.candidates, max_pairs=args.max_pairs, encoder=args.encoder,
+                                      search_range=(dmin, dmax), quiet=args.quiet)
+    print(f"target: {rec.target}" + (f"   encoder: {rec.encoder}" if rec.encoder else ""))
+    print(table(rec))
+    if args.json:
+        print(f"wrote {write_json(rec, args.json)}")
+    if args.plot:
+        plot = write_plot(rec, args.plot)
+        if plot is None:
+            print("rsadapt: warning: --plot needs matplotlib (pip install matplotlib); no plot written")
+        else:
+            print(f"wrote {plot}")
+    return 0

@@ -1,0 +1,137 @@
+"""Label-free descriptors of a stereo domain, one vector per image crop and group.
+
+Groups (each a fixed-length vector per crop, so two datasets of any size and band count compare):
+
+- ``radiometry``: quantiles of the gray level as a fraction of the bit depth's full scale, the band
+  spread (how coloured the scene is) and the number of bands;
+- ``gradient``: quantiles of the log gradient magnitude of the z-scored gray image and the structure
+  tensor's coherence (how rectilinear the scene is);
+- ``spectrum``: the radially averaged log power spectrum of the z-scored gray image in log-spaced
+  frequency bands (texture scale, blur, noise floor);
+- ``objects``: granulometry (pattern spectrum of openings by squares of growing size) of two
+  height-like maps: the SGBM disparity (elevated objects) and the gray image (bright objects) — the
+  object-size distribution without any segmentation;
+- ``disparity``: the SGBM disparity range (2nd / 50th / 98th percentiles, spread, share of
+  left-right-consistent pixels) in the pixels the networks see.
+
+SGBM is :func:`rsadapt.classic.sgbm` (the signed convention, left-right checked, holes filled).
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+IMAGE_GROUPS = ("radiometry", "gradient", "spectrum", "objects", "disparity")
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+SPECTRUM_BINS = 10
+GRANULES = (3, 5, 9, 17, 33)  # square structuring elements (px)
+DEFAULT_SEARCH_RANGE = (-64, 64)
+
+
+def gray_fraction(image_hwc: np.ndarray, bit_depth: int) -> np.ndarray:
+    """H×W gray (band mean) as a fraction of full scale; non-finite pixels as 0."""
+    arr = np.nan_to_num(np.asarray(image_hwc, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    return arr.mean(axis=2) / float(2 ** int(bit_depth) - 1)
+
+
+def _zscore(gray: np.ndarray) -> np.ndarray:
+    std = float(gray.std())
+    return (gray - float(gray.mean())) / (std if std > 1e-12 else 1.0)
+
+
+def radiometry(image_hwc: np.ndarray, bit_depth: int) -> np.ndarray:
+    gray = gray_fraction(image_hwc, bit_depth)
+    arr = np.asarray(image_hwc, np.float32)
+    arr = arr[..., None] if arr.ndim == 2 else arr
+    spread = float(np.nan_to_num(arr).std(axis=2).mean()) / float(2 ** int(bit_depth) - 1)
+    return np.array([*np.quantile(gray, QUANTILES), spread, float(arr.shape[2])], np.float64)
+
+
+def gradient(gray: np.ndarray) -> np.ndarray:
+    z = _zscore(gray.astype(np.float32))
+    gx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.log10(np.hypot(gx, gy) + 1e-3)
+    # coherence of the structure tensor averaged over 7×7 windows: 1 for straight edges, 0 for isotropic
+    jxx, jyy, jxy = (cv2.GaussianBlur(a, (7, 7), 0) for a in (gx * gx, gy * gy, gx * gy))
+    lam = np.sqrt((jxx - jyy) ** 2 + 4 * jxy ** 2)
+    coherence = float((lam / (jxx + jyy + 1e-6)).mean())
+    return np.array([*np.quantile(mag, QUANTILES), coherence], np.float64)
+
+
+def power_spectrum(gray: np.ndarray, bins: int = SPECTRUM_BINS) -> np.ndarray:
+    """log10 mean power of the Hann-windowed z-scored image in ``bins`` log-spaced radial frequency bands
+    from 1/64 to 1/2 cycle per pixel."""
+    z = _zscore(gray.astype(np.float64))
+    h, w = z.shape
+    window = np.outer(np.hanning(h), np.hanning(w))
+    power = np.abs(np.fft.fftshift(np.fft.fft2(z * window))) ** 2 / (window ** 2).sum()
+    fy = np.fft.fftshift(np.fft.fftfreq(h))[:, None]
+    fx = np.fft.fftshift(np.fft.fftfreq(w))[None]
+    radius = np.hypot(fy, fx)
+    edges = np.geomspace(1 / 64, 0.5, bins + 1)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        ring = (radius >= lo) & (radius < hi)
+        out.append(math.log10(float(power[ring].mean()) + 1e-12) if ring.any() else 0.0)
+    return np.array(out, np.float64)
+
+
+def granulometry(field: np.ndarray, sizes=GRANULES) -> np.ndarray:
+    """Pattern spectrum: the share of the field's volume (above its minimum) removed by openings with
+    squares of each size in turn, plus the share left after the largest. Sums to 1."""
+    f = np.asarray(field, np.float32)
+    f = np.nan_to_num(f - np.nanmin(f) if np.isfinite(f).any() else np.zeros_like(f))
+    volumes = [float(f.sum())]
+    for s in sizes:
+        opened = cv2.morphologyEx(f, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (s, s)))
+        volumes.append(float(opened.sum()))
+    total = volumes[0]
+    if total <= 1e-9:
+        return np.r_[np.zeros(len(sizes)), 1.0]
+    removed = [(a - b) / total for a, b in zip(volumes[:-1], volumes[1:])]
+    return np.array([*removed, volumes[-1] / total], np.float64)
+
+
+def sgbm_disparity(left_hwc, right_hwc, bit_depth: int, search_range) -> tuple[np.ndarray, np.ndarray]:
+    """SGBM over ``search_range`` on the pair padded by the range's reach on both sides (mirrored), so
+    that the columns OpenCV leaves unmatched at the image border are padding: a crop as narrow as the
+    search range still gets a disparity everywhere."""
+    from ..classic import sgbm
+
+    pad = int(max(abs(search_range[0]), abs(search_range[1])))
+    l = cv2.copyMakeBorder(np.ascontiguousarray(left_hwc, np.float32), 0, 0, pad, pad, cv2.BORDER_REFLECT)
+    r = cv2.copyMakeBorder(np.ascontiguousarray(right_hwc, np.float32), 0, 0, pad, pad, cv2.BORDER_REFLECT)
+    l, r = (a[..., None] if a.ndim == 2 else a for a in (l, r))
+    disp, valid = sgbm(l, r, search_range, bit_depth=bit_depth, fill=True)
+    w = left_hwc.shape[1]
+    return disp[:, pad:pad + w], valid[:, pad:pad + w]
+
+
+def disparity_range(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    share = float(valid.mean())
+    values = disp[valid & np.isfinite(disp)]
+    if values.size < 16:
+        values = disp[np.isfinite(disp)]
+    if values.size == 0:
+        return np.array([0.0, 0.0, 0.0, 0.0, share])
+    p2, p50, p98 = np.percentile(values, (2, 50, 98))
+    return np.array([p2, p50, p98, p98 - p2, share], np.float64)
+
+
+def crop_descriptors(left_hwc: np.ndarray, right_hwc: np.ndarray, bit_depth: int, *,
+                     search_range=DEFAULT_SEARCH_RANGE) -> dict[str, np.ndarray]:
+    """Every image group of one crop (left H×W×C, right H×W×C raw band values)."""
+    gray = gray_fraction(left_hwc, bit_depth).astype(np.float32)
+    disp, valid = sgbm_disparity(left_hwc, right_hwc, bit_depth, search_range)
+    return {
+        "radiometry": radiometry(left_hwc, bit_depth),
+        "gradient": gradient(gray),
+        "spectrum": power_spectrum(gray),
+        "objects": np.r_[granulometry(disp), granulometry(gray)],
+        "disparity": disparity_range(disp, valid),
+    }

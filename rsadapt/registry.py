@@ -30,6 +30,33 @@ def resolve_callable(target: str | Callable, what: str) -> Callable:
 
 
 @dataclass(frozen=True)
+class InputConv:
+    """A convolution weight whose input channels follow the band count: ``lead`` channels that do not
+    (e.g. a disparity map fed beside the image), then ``groups`` blocks of one channel per band (e.g.
+    [image | x-gradient | y-gradient] is ``groups=3``). Weights saved for another band count are
+    refitted block by block (:func:`rsadapt.nn.adapt_input_conv`)."""
+
+    key: str
+    lead: int = 0
+    groups: int = 1
+
+
+def _input_convs(value) -> tuple[InputConv, ...]:
+    if value is None or value == "":
+        return ()
+    items = (value,) if isinstance(value, (str, InputConv)) else tuple(value)
+    convs = []
+    for item in items:
+        if isinstance(item, str) and item:
+            convs.append(InputConv(item))
+        elif isinstance(item, InputConv):
+            convs.append(item)
+        else:
+            raise RegistryError(f"Capabilities.first_conv: {item!r} is not a state_dict key or an InputConv")
+    return tuple(convs)
+
+
+@dataclass(frozen=True)
 class Capabilities:
     """What an architecture can do, declared at registration (listing never builds a network).
 
@@ -38,6 +65,11 @@ class Capabilities:
     - ``range_divisor``: dmin/dmax are rounded outward to multiples of this.
     - ``band_counts``: accepted input band counts; ``None`` means any.
     - ``default_range``: ``(dmin, dmax)`` used when none is given.
+    - ``first_conv``: the state_dict key(s) of the input convolution(s) whose input channels are the
+      bands (a key, an :class:`InputConv`, or a tuple of them), as timm's pretrained configs name it.
+      Weights saved for another band count are refitted there, and only there, when they are loaded
+      (``load_state_dict``, ``rsadapt convert``, the zoo). A network may override it per instance with
+      a ``first_conv`` attribute (when the key depends on its options, e.g. a timm backbone).
     """
 
     signed_range: bool = True
@@ -45,11 +77,16 @@ class Capabilities:
     range_divisor: int = 1
     band_counts: tuple[int, ...] | None = None
     default_range: tuple[int, int] = (-64, 64)
+    first_conv: tuple[InputConv, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "first_conv", _input_convs(self.first_conv))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["band_counts"] = list(self.band_counts) if self.band_counts is not None else None
         d["default_range"] = list(self.default_range)
+        d["first_conv"] = [c.key if (c.lead, c.groups) == (0, 1) else asdict(c) for c in self.first_conv]
         return d
 
 

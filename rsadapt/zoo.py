@@ -18,7 +18,9 @@ from typing import Any
 import torch
 
 from .card import ModelCard, Training, Weights
+from .checks import check_disp_range
 from .errors import RsadaptError
+from .nn.weights import check_state_dict, read_safetensors
 from .utils import sha256_file
 
 CARD_FILE = "card.json"
@@ -33,9 +35,7 @@ PACKAGED_ZOO = "_zoo"  # package data folder of a wheel: rsadapt/_zoo/<arch.tag>
 
 def _checkout_zoo_dir() -> Path | None:
     """The repository's ``zoo/`` when rsadapt runs from a source checkout (editable install), else None."""
-    import rsadapt
-
-    root = Path(rsadapt.__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[1]
     if (root / "pyproject.toml").is_file() and (root / "zoo").is_dir():
         return root / "zoo"
     return None
@@ -165,32 +165,8 @@ def verify_dir(directory: str | Path) -> ModelCard:
     return card
 
 
-def check_state_dict(module: torch.nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
-    """Strict key/shape comparison with a one-line message naming the first culprits."""
-    expected = module.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    shaped = [k for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape)]
-    if not (missing or unexpected or shaped):
-        return
-    parts = []
-    if missing:
-        parts.append(f"{len(missing)} missing (first: {', '.join(missing[:3])})")
-    if unexpected:
-        parts.append(f"{len(unexpected)} unexpected (first: {', '.join(unexpected[:3])})")
-    if shaped:
-        k = shaped[0]
-        parts.append(f"{len(shaped)} mis-shaped (first: {k} {tuple(state[k].shape)} vs model {tuple(expected[k].shape)})")
-    raise RsadaptError(f"{where}: weights do not fit {type(module).__name__}: {'; '.join(parts)}")
-
-
 def load_weights_into(network: torch.nn.Module, path: Path, dtype: str = "float32") -> None:
-    from safetensors.torch import load_file
-
-    try:
-        state = load_file(str(path))
-    except Exception as exc:  # noqa: BLE001 - a corrupt file is a user error
-        raise RsadaptError(f"{path}: not a readable safetensors file: {exc}") from None
+    state = read_safetensors(path)
     if dtype != "float32":
         state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
     check_state_dict(network, state, str(path))
@@ -211,8 +187,6 @@ def load_model(name: str | Path, *, pretrained: bool = True, disp_range=None, in
     if in_chans is not None and int(in_chans) != card.in_chans:
         raise RsadaptError(f"{directory / CARD_FILE}: model takes in_chans={card.in_chans}, not {in_chans}")
     if disp_range is not None:
-        from .api import check_disp_range
-
         card = copy.deepcopy(card)
         card.disp_range = list(check_disp_range(disp_range))
         if card.range_strategy == "native" and card.disp_range[0] < 0:

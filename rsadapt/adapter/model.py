@@ -7,8 +7,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..api import check_disp_range, create_model
+from ..build import build_network
 from ..card import ModelCard, Normalization
+from ..checks import check_disp_range, check_stereo_pair, check_tensor_inputs
 from ..errors import RsadaptError
 from ..plugins import get_host
 from ..registry import Capabilities
@@ -62,12 +63,8 @@ class SatelliteModel(nn.Module):
         return flip_output(out)
 
     def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
-        from ..api import check_tensor_inputs
-
         check_tensor_inputs(self, (left, right), strict=True)
-        if left.dim() != 4 or right.shape != left.shape:
-            raise RsadaptError(f"left and right must be B×C×H×W of one shape, got {tuple(left.shape)} and "
-                               f"{tuple(right.shape)}")
+        check_stereo_pair(left, right)
 
 
 def flip_output(out: StereoOutput) -> StereoOutput:
@@ -111,7 +108,7 @@ def _network_for_range(network: nn.Module, arch: str, arch_kwargs: dict, wanted:
     if not arch:
         raise RsadaptError(f"network was built for disp_range={have!r} but {wanted!r} is needed, and it has no "
                            f"arch_name to rebuild it; create it with rsadapt.create_model(..., disp_range={wanted})")
-    rebuilt = create_model(arch, disp_range=wanted, in_chans=in_chans, **arch_kwargs)
+    rebuilt = build_network(arch, disp_range=wanted, in_chans=in_chans, **arch_kwargs)
     try:
         rebuilt.load_state_dict(network.state_dict(), strict=True)
     except RuntimeError as exc:
@@ -162,7 +159,7 @@ def adapt(model: nn.Module | str, *, disp_range=None, stats: Stats | str | Path 
                            f"range_strategy='shift' (or 'auto')")
     strategy = make_strategy(range_strategy, dr, caps)
     if network is None:
-        network = create_model(arch, disp_range=strategy.network_range, in_chans=in_chans, **arch_kwargs)
+        network = build_network(arch, disp_range=strategy.network_range, in_chans=in_chans, **arch_kwargs)
     else:
         network = _network_for_range(network, arch, arch_kwargs, strategy.network_range, in_chans)
     if bit_depth is None and stats is not None:
@@ -180,5 +177,5 @@ def build_from_card(card: ModelCard) -> SatelliteModel:
     """The untrained model a card describes (weights are loaded by the caller)."""
     caps = get_host().models.get(card.arch).capabilities
     strategy = make_strategy(card.range_strategy, tuple(card.disp_range), caps)
-    network = create_model(card.arch, disp_range=strategy.network_range, in_chans=card.in_chans, **card.arch_kwargs)
+    network = build_network(card.arch, disp_range=strategy.network_range, in_chans=card.in_chans, **card.arch_kwargs)
     return SatelliteModel(network, card=card, strategy=strategy)

@@ -4,15 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-
-def add_model_arguments(p) -> None:
-    """``--model`` and what a bare architecture name needs (shared by eval and predict)."""
-    p.add_argument("--model", required=True, help="zoo tag, local-dir:DIR, DIR, or an architecture name "
-                   "(untrained; needs --disp-range and --normalization)")
-    p.add_argument("--disp-range", nargs=2, type=int, metavar=("DMIN", "DMAX"), help="range of a bare architecture")
-    p.add_argument("--normalization", choices=("image", "none"), help="normalisation of a bare architecture")
-    p.add_argument("--in-chans", type=int, help="bands of a bare architecture (default: the data's)")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (default: cpu)")
+from .model_args import add_model_arguments, check_tile_arguments  # noqa: F401 - cmd_predict imports them here
 
 
 def register(sub) -> None:
@@ -44,8 +36,6 @@ def run(args) -> int:
         raise RsadaptError(f"--max-samples must be >= 1, got {args.max_samples}")
     from ..evaluate.model_arg import check_device
     from ..utils import OutputSet, check_output, ensure_folder
-    from .cmd_predict import check_tile_arguments
-
     check_tile_arguments(args.tile, args.overlap)
     check_device(args.device)
     print_json = args.json == "-"

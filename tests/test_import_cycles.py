@@ -1,0 +1,175 @@
+"""No import cycle in ``rsadapt/`` or ``plugins/``: data flows one way (docs/internals.md).
+
+The graph is static (read from the source with ``ast``, nothing imported): every ``import`` statement
+counts, also those inside functions, since a lazy import only hides a cycle from the interpreter, not
+from the reader. ``from pkg import name`` is an edge to ``pkg.name`` when that is a module, else to
+``pkg`` (its ``__init__``). Imports under ``if TYPE_CHECKING:`` are annotations only and are skipped.
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = [(ROOT, "rsadapt")] + [(ROOT / "plugins", p.name) for p in sorted((ROOT / "plugins").glob("rsadapt_*"))]
+
+
+def module_files() -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for base, top in SOURCES:
+        for path in sorted((base / top).rglob("*.py")):
+            rel = path.relative_to(base).with_suffix("")
+            parts = list(rel.parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            found[".".join(parts)] = path
+    return found
+
+
+def _is_package(name: str, files: dict[str, Path]) -> bool:
+    return name in files and files[name].name == "__init__.py"
+
+
+def _type_checking_only(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
+    while node in parents:
+        node = parents[node]
+        if isinstance(node, ast.If):
+            test = node.test
+            if (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+                    (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"):
+                return True
+    return False
+
+
+def imports_of(name: str, files: dict[str, Path]) -> set[str]:
+    tree = ast.parse(files[name].read_text(), str(files[name]))
+    parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
+    package = name if _is_package(name, files) else name.rpartition(".")[0]
+    targets: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            if _type_checking_only(node, parents):
+                continue
+            for alias in node.names:
+                targets.add(alias.name)
+        elif isinstance(node, ast.ImportFrom):
+            if _type_checking_only(node, parents):
+                continue
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            for alias in node.names:
+                sub = f"{module}.{alias.name}"
+                targets.add(sub if sub in files else module)
+    edges = set()
+    for target in targets:
+        while target and target not in files:  # `import a.b.c` of a non-module name: its nearest module
+            target = target.rpartition(".")[0]
+        if target and target != name:
+            edges.add(target)
+    return edges
+
+
+def import_graph(exclude=lambda name: False) -> dict[str, set[str]]:
+    files = module_files()
+    graph = {n: {t for t in imports_of(n, files) if not exclude(t)} for n in files if not exclude(n)}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+    counter = 0
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = counter
+        counter += 1
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in graph:
+                    continue
+                if child not in index:
+                    index[child] = low[child] = counter
+                    counter += 1
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = []
+                while True:
+                    top = stack.pop()
+                    on_stack.discard(top)
+                    component.append(top)
+                    if top == node:
+                        break
+                if len(component) > 1:
+                    found.append(sorted(component))
+    return found
+
+
+def shortest_cycle(graph: dict[str, set[str]], component: list[str]) -> list[str]:
+    """One concrete loop inside a component, for the failure message."""
+    from collections import deque
+
+    members = set(component)
+    start = component[0]
+    prev: dict[str, str] = {}
+    queue = deque([start])
+    while queue:
+        node = queue.popleft()
+        for child in sorted(graph[node] & members):
+            if child == start:
+                path = [node]
+                while path[-1] != start:
+                    path.append(prev[path[-1]])
+                return list(reversed(path)) + [start]
+            if child not in prev:
+                prev[child] = node
+                queue.append(child)
+    return component
+
+
+def test_cycle_finder_sees_a_lazy_import_cycle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(graph) == [["a", "b", "c"]]
+    assert shortest_cycle(graph, ["a", "b", "c"]) == ["a", "b", "c", "a"]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_the_graph_holds_function_level_imports():
+    graph = import_graph()
+    # api.create_model imports the zoo inside the function: the edge must be in the graph
+    assert "rsadapt.zoo" in graph["rsadapt.api"]
+    assert "rsadapt" in graph["rsadapt_hmsmnet"]
+
+
+# rsadapt.predict (tiling, scene I/O, the numpy API) is being rebuilt as a package without back imports
+# (issue 14); until it has landed its modules are left out of the graph.
+def _predict_in_progress(name: str) -> bool:
+    return name == "rsadapt.predict" or name.startswith(("rsadapt.predict.", "rsadapt.predict_", "rsadapt.numpy_api"))
+
+
+def test_no_import_cycles():
+    graph = import_graph(exclude=_predict_in_progress)
+    found = cycles(graph)
+    loops = [" → ".join(shortest_cycle(graph, c)) for c in found]
+    assert not found, "import cycles: " + " | ".join(loops)

@@ -1,7 +1,6 @@
 """Public entry points: create_model, list_models, is_model, load_dataset."""
 from __future__ import annotations
 
-
 from .build import arch_entry, build_network
 from .checks import check_disp_range, check_tensor_inputs  # noqa: F401 - their old public home
 from .errors import RsadaptError

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import RsadaptError
+from .jsonfile import parse_json, read_json
 
 DISPARITY_CONVENTION = "left pixel x is at x - d in the right image; right-view d_r: right pixel x at x + d_r in the left"
 MANNERS = ("supervised", "unsupervised", "unsupervised_attention", "pretrain", "converted", "untrained")
@@ -82,20 +83,11 @@ class ModelCard:
 
     @classmethod
     def from_json(cls, text: str, *, where: str = "card") -> "ModelCard":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise RsadaptError(f"{where}: invalid JSON: {exc}") from None
-        return cls.from_dict(data, where=where)
+        return cls.from_dict(parse_json(text, where), where=where)
 
     @classmethod
     def load(cls, path: str | Path) -> "ModelCard":
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise RsadaptError(f"{path}: cannot read model card: {exc.strerror}") from None
-        return cls.from_json(text, where=str(path))
+        return cls.from_dict(read_json(path, "model card"), where=str(path))
 
     def save(self, path: str | Path) -> None:
         from .utils import atomic_write_text

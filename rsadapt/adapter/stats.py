@@ -71,14 +71,9 @@ class Stats:
 
     @classmethod
     def load(cls, path: str | Path) -> "Stats":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except OSError as exc:
-            raise RsadaptError(f"{path}: cannot read stats: {exc.strerror}") from None
-        except json.JSONDecodeError as exc:
-            raise RsadaptError(f"{path}: invalid JSON: {exc}") from None
-        return cls.from_dict(data, where=str(path))
+        from ..jsonfile import read_json
+
+        return cls.from_dict(read_json(path, "stats"), where=str(path))
 
     @classmethod
     def coerce(cls, value: "Stats | str | Path | dict | None") -> "Stats | None":

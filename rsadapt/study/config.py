@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import copy
 import itertools
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -191,11 +190,6 @@ def parse_study(data: Any, where: str = "study") -> StudyConfig:
 
 
 def load_study(path) -> StudyConfig:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise RsadaptError(f"{path}: cannot read study config: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise RsadaptError(f"{path}: invalid JSON: {exc}") from None
-    return parse_study(data, where=str(path))
+    from ..jsonfile import read_json
+
+    return parse_study(read_json(path, "study config"), where=str(path))

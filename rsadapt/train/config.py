@@ -296,19 +296,6 @@ def config_hash(resolved: dict) -> str:
 
 def load_config_file(path) -> dict:
     """Read a JSON config file; errors name the file."""
-    from pathlib import Path
+    from ..jsonfile import read_json
 
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise RsadaptError(f"{path}: cannot read config: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise RsadaptError(f"{path}: not a JSON text file (invalid UTF-8 at byte {exc.start})") from None
-    try:
-        data = json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise RsadaptError(f"{path}: invalid JSON: {' '.join(str(exc).split())[:200]}") from None
-    if not isinstance(data, dict):
-        raise RsadaptError(f"{path}: a config must be a JSON object")
-    return data
+    return read_json(path, "config", require_object=True)

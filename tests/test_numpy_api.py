@@ -80,7 +80,7 @@ def test_a_zoo_tag_is_loaded_and_verified():
     (("hmsmnet_tiny",), {}, r"'hmsmnet_tiny' is an architecture without weights"),
     (("nope",), {}, r"unknown model 'nope'"),
     ((42,), {}, r"model must be a zoo tag.*got int 42"),
-    (("M", "left.tif"), {}, r"left is a path \('left.tif'\)"),
+    (("M", "left.tif"), {}, r"left image 'left.tif' is not a file \(no such file\)"),
     (("M", [[1, 2]]), {}, r"left must be a numpy array H×W or H×W×C, got list"),
     (("M", "TENSOR"), {}, r"got torch.Tensor.*\.cpu\(\)\.numpy\(\)"),
     (("M", "CHW"), {}, r"takes 3 band\(s\), the images have 56 \(shape \(3, 40, 56\); bands go last"),

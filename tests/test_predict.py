@@ -183,7 +183,7 @@ def test_tiling_seams_would_show_without_scene_normalisation(local_arch, monkeyp
     tiler = TiledPredictor(model, tile=128, overlap=64, progress=False)
     tiled, _ = tiler.predict_arrays(left, right.astype(np.float32))
     assert np.abs(tiled - whole).max() < 0.05
-    import rsadapt.predict as predict_module
+    import rsadapt.predict.tiling as predict_module
 
     monkeypatch.setattr(predict_module, "_uses_image_normalization", lambda model: False)  # per-tile z-scores
     per_tile, _ = tiler.predict_arrays(left, right.astype(np.float32))

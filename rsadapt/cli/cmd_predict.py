@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+from ..predict.geometry import check_tile_arguments  # noqa: F401  (re-exported: cmd_eval checks --tile with it)
 from .cmd_eval import add_model_arguments
 
 
@@ -39,47 +40,14 @@ def _overlap(text: str):
         raise __import__("argparse").ArgumentTypeError(f"--overlap must be an integer or 'auto', got {text!r}") from None
 
 
-def check_tile_arguments(tile, overlap) -> None:
-    """--tile / --overlap as the help describes them: positive tile, overlap > 0 (3/8 of it must exceed the
-    reach of the tile border, which 0 never does) and smaller than the tile."""
-    from ..errors import RsadaptError
-
-    if tile is not None and tile <= 0:
-        raise RsadaptError(f"--tile must be a positive number of pixels, got {tile}")
-    if overlap is None or overlap == "auto":
-        return
-    if overlap < 0:
-        raise RsadaptError(f"--overlap must be a positive number of pixels or 'auto', got {overlap}")
-    if overlap == 0:
-        raise RsadaptError("--overlap 0 is not allowed: 3/8 of the overlap must exceed the reach of the tile border "
-                           "(use 'auto' to measure it)")
-    if tile is not None and overlap >= tile:
-        raise RsadaptError(f"--overlap {overlap} must be smaller than --tile {tile}")
-
-
-def auto_overlap(model, tile: int) -> int:
-    """Overlap from the measured border reach of ``model``, capped at half a tile (with a warning)."""
-    import sys
-
-    from ..predict import border_reach, model_divisor, overlap_for_reach
-
-    probe = min(max(tile, 128), 512)
-    reach = border_reach(model, size=probe)
-    overlap = overlap_for_reach(reach, model_divisor(model))
-    if reach >= probe // 2 or overlap >= tile:
-        overlap = tile // 2
-        print(f"rsadapt: warning: the tile border moves this model's output over >= {reach} px (a global "
-              f"operation or a very deep aggregation); tiles cannot match a whole-image run exactly; "
-              f"using --overlap {overlap}", file=sys.stderr)
-    return overlap
-
-
 def run(args) -> int:
     from ..errors import RsadaptError
     from ..evaluate import resolve_model
     from ..evaluate.model_arg import check_device
     from ..io import image_info
-    from ..predict import predict_batch, predict_scene
+    from ..io._common import existing_file
+    from ..predict import auto_overlap, predict_batch, predict_scene
+    from ..predict.scene import SceneOutputs, check_scene_outputs
 
     if args.batch:
         if not args.out_dir:
@@ -90,20 +58,10 @@ def run(args) -> int:
         raise RsadaptError("predict needs --left L --right R --out D.tif (or --batch SPEC --out-dir DIR)")
     check_tile_arguments(args.tile, args.overlap)
     check_device(args.device)
-    if not args.batch:  # refuse an unwritable output or one that is an input before loading anything
-        from ..utils import check_output
-
-        from ..io._common import existing_file
-
+    if not args.batch:  # refuse a missing input or an unwritable output before loading anything
         existing_file(args.left)
         existing_file(args.right)
-        check_output(args.out, inputs=(args.left, args.right), what="--out")
-        if args.right_out:
-            import os
-
-            if os.path.abspath(args.right_out) == os.path.abspath(args.out):
-                raise RsadaptError(f"--right-out {args.right_out} is the same file as --out")
-            check_output(args.right_out, inputs=(args.left, args.right), what="--right-out")
+        check_scene_outputs(args.left, args.right, SceneOutputs(args.out, args.right_out))
     in_chans = args.in_chans
     if in_chans is None and args.left:
         in_chans = image_info(args.left).bands

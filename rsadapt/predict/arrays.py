@@ -1,0 +1,223 @@
+"""``rsadapt.predict(model, left, right)``: the disparity of a pair of numpy images, in one call.
+
+The model is a zoo tag (``arch.tag``), ``local-dir:DIR`` / a model folder, or an adapted model object
+(``rsadapt.create_model("arch.tag", pretrained=True)``, ``rsadapt.adapt(...)``). Images are H×W or H×W×C
+numpy arrays of raw band values (any integer, bool or float dtype; channels last), as read from the
+files: the model's card normalises them. Pairs small enough run whole; larger ones are tiled with the
+feathered blending of ``rsadapt predict`` (``tile`` / ``overlap``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ..errors import RsadaptError
+from .confidence import DEFAULT_LR_THRESHOLD, lr_products
+from .geometry import DEFAULT_OVERLAP, DEFAULT_TILE, check_tiling
+from .tiling import TiledPredictor, check_cost_volume, data_mask, network_confidence
+
+DEFAULT_MAX_WHOLE_PIXELS = 1024 * 1024
+
+
+class Prediction(NamedTuple):
+    """What ``rsadapt.predict(..., confidence=True)`` returns: H×W float32 ``disparity`` (NaN where the left
+    image holds no data), float32 ``confidence`` in [0, 1] and the uint8 ``validity`` bitmask
+    (:mod:`rsadapt.predict.confidence`)."""
+
+    disparity: np.ndarray
+    confidence: np.ndarray
+    validity: np.ndarray
+
+
+def _image(array: Any, what: str) -> tuple[np.ndarray, float | None]:
+    """``array`` (or the image file it names) as a float32 H×W×C array and the file's nodata, or a
+    one-line error naming what is wrong with it."""
+    file_nodata = None
+    if isinstance(array, (str, Path)):
+        from ..io import image_info, read_image
+
+        path = Path(array)
+        if not path.is_file():
+            raise RsadaptError(f"rsadapt.predict: {what} image {str(array)!r} is not a file "
+                               f"({'a folder' if path.is_dir() else 'no such file'})")
+        file_nodata = image_info(path).nodata
+        array = read_image(path)
+    if not isinstance(array, np.ndarray):
+        kind = f"{type(array).__module__}.{type(array).__name__}".removeprefix("builtins.")
+        hint = " (call .cpu().numpy() and put the bands last, or call the model on B×C×H×W tensors)" \
+            if type(array).__module__.startswith("torch") else ""
+        raise RsadaptError(f"rsadapt.predict: {what} must be a numpy array H×W or H×W×C, got {kind}{hint} "
+                           f"(or the path of an image file)")
+    if array.ndim not in (2, 3):
+        raise RsadaptError(f"rsadapt.predict: {what} must be H×W or H×W×C (bands last), got shape {array.shape}")
+    if array.dtype.kind not in "biuf":
+        raise RsadaptError(f"rsadapt.predict: {what} has dtype {array.dtype}; images are bool, integer or float")
+    if array.shape[0] < 1 or array.shape[1] < 1 or (array.ndim == 3 and array.shape[2] < 1):
+        raise RsadaptError(f"rsadapt.predict: {what} is empty (shape {array.shape})")
+    image = array[..., None] if array.ndim == 2 else array
+    return np.ascontiguousarray(image, dtype=np.float32), file_nodata
+
+
+def _model(model: Any, device):
+    from torch import nn
+
+    from ..adapter.model import SatelliteModel
+
+    if isinstance(model, (str, Path)):
+        name = str(model)
+        from ..plugins import get_host
+
+        if name in get_host().models:
+            raise RsadaptError(f"rsadapt.predict: {name!r} is an architecture without weights; name a zoo tag "
+                               f"such as '{name}.<tag>' (see `rsadapt zoo list`), a model folder, or pass "
+                               f"rsadapt.adapt({name!r}, ...)")
+        from ..evaluate.model_arg import resolve_model
+
+        return resolve_model(name, device=device)
+    if isinstance(model, SatelliteModel):
+        return model
+    if isinstance(model, nn.Module):
+        raise RsadaptError(f"rsadapt.predict: {type(model).__name__} is a bare network (normalised inputs, its "
+                           f"own range); wrap it with rsadapt.adapt(network, disp_range=..., normalization=...) "
+                           f"or pass a zoo tag")
+    raise RsadaptError(f"rsadapt.predict: model must be a zoo tag, a model folder or an adapted model, got "
+                       f"{type(model).__name__} {model!r:.60}")
+
+
+def _steps(tta) -> tuple[str, ...]:
+    from ..tta import parse_steps
+
+    if tta is None:
+        return ()
+    if isinstance(tta, str) or (isinstance(tta, (list, tuple)) and all(isinstance(s, str) for s in tta)):
+        try:
+            return parse_steps(tta if isinstance(tta, str) else ",".join(tta))
+        except RsadaptError as exc:
+            raise RsadaptError(f"rsadapt.predict: tta={tta!r}: {str(exc).removeprefix('--tta: ')}") from None
+    raise RsadaptError(f"rsadapt.predict: tta must be None, a comma list or a list of step names, got {tta!r}")
+
+
+def predict_views(net, left: np.ndarray, right: np.ndarray, *, device, steps=(), want_lr: bool = False,
+                  nodata: float | None = None, tile: int | None = None, overlap: int | None = None,
+                  max_whole_pixels: int = DEFAULT_MAX_WHOLE_PIXELS, bit_depth: int = 8) -> dict[str, np.ndarray]:
+    """``{"left", ["right", "confidence"]}`` H×W float32 maps of an H×W×C float32 pair (NaN / Inf pixels
+    zeroed: they are nodata); whole when small enough, else tiled (test-time steps only whole)."""
+    import torch
+
+    h, w = left.shape[:2]
+    left = np.where(np.all(np.isfinite(left), axis=-1, keepdims=True), left, 0).astype(np.float32)
+    right = np.where(np.all(np.isfinite(right), axis=-1, keepdims=True), right, 0).astype(np.float32)
+    if h * w > max_whole_pixels:
+        if steps:
+            raise RsadaptError(f"rsadapt.predict: tta needs images that run whole (≤ {max_whole_pixels} pixels, "
+                               f"max_whole_pixels); this one is {w}x{h}")
+        tiler = TiledPredictor(net, tile=tile or DEFAULT_TILE, overlap=DEFAULT_OVERLAP if overlap is None else overlap,
+                               device=device, progress=False)
+        return tiler.predict_views(left, right, want_right=want_lr, want_confidence=want_lr, nodata=nodata)
+    check_cost_volume(net, h, w, device, what="image")
+    lt = torch.from_numpy(left.transpose(2, 0, 1).copy())[None].to(device)
+    rt = torch.from_numpy(right.transpose(2, 0, 1).copy())[None].to(device)
+    views: dict[str, np.ndarray] = {}
+    if steps:
+        from ..tta import predict_with_tta
+
+        views["left"] = predict_with_tta(net, lt, rt, steps, bit_depth=bit_depth)[0, 0].float().cpu().numpy()
+    with torch.inference_mode():
+        if not steps or want_lr:
+            out = net(lt, rt)
+            views.setdefault("left", out.disparity[0, 0].float().cpu().numpy())
+            if want_lr:
+                conf = network_confidence(out, h, w)
+                if conf is not None:
+                    views["confidence"] = conf
+        if want_lr:
+            views["right"] = net.predict_right(lt, rt).disparity[0, 0].float().cpu().numpy()
+    return views
+
+
+def predict(model, left, right, *, tta=None, tile: int | None = None, overlap: int | None = None,
+            nodata: float | None = None, device=None, max_whole_pixels: int = DEFAULT_MAX_WHOLE_PIXELS,
+            confidence: bool = False, lr_threshold: float = DEFAULT_LR_THRESHOLD):
+    """H×W float32 left-view disparity of one pair (sign convention: left x is at x − d on the right).
+
+    - ``model``: zoo tag, ``local-dir:DIR`` / model folder, or an adapted model (left in its train/eval
+      state as given).
+    - ``left``, ``right``: H×W or H×W×C numpy arrays of one shape, raw band values, any real dtype, or
+      paths of image files (their nodata tag is used); the band count must be the model's.
+    - ``tta``: ``None`` or test-time steps, ``"valign,vflip,lrfill"`` or a list of them (pairs that run
+      whole only).
+    - ``tile`` / ``overlap``: tiling of pairs above ``max_whole_pixels`` (defaults 1024 / 128 px).
+    - ``nodata``: input value marking missing pixels (besides all-zero and NaN / Inf ones).
+    - ``confidence``: also the confidence map and the validity bitmask of the left-right check (the right
+      view is predicted for it): returns a :class:`Prediction` ``(disparity, confidence, validity)``.
+
+    Pixels where the left image holds no data are NaN.
+    """
+    from ..evaluate.model_arg import check_device
+
+    steps = _steps(tta)
+    if nodata is not None:
+        try:
+            nodata = float(nodata)
+        except (TypeError, ValueError):
+            raise RsadaptError(f"rsadapt.predict: nodata must be a number, got {nodata!r}") from None
+    if tile is not None or overlap is not None:
+        try:
+            check_tiling(DEFAULT_TILE if tile is None else tile, DEFAULT_OVERLAP if overlap is None else overlap)
+        except RsadaptError as exc:
+            raise RsadaptError(f"rsadapt.predict: tile={tile!r}, overlap={overlap!r}: {exc}") from None
+    if not isinstance(confidence, bool):
+        raise RsadaptError(f"rsadapt.predict: confidence must be True or False, got {confidence!r}")
+    dev = check_device(device)
+    (l_img, l_nodata), (r_img, r_nodata) = _image(left, "left"), _image(right, "right")
+    if l_img.shape != r_img.shape:
+        raise RsadaptError(f"rsadapt.predict: left and right differ in shape: {_shape(left, l_img)} vs "
+                           f"{_shape(right, r_img)}")
+    net = _model(model, dev)
+    bands = l_img.shape[2]
+    if bands != net.in_chans:
+        raise RsadaptError(f"rsadapt.predict: the model takes {net.in_chans} band(s), the images have {bands} "
+                           f"(shape {_shape(left, l_img)}; "
+                           f"bands go last: H×W×C)")
+    l_nodata = nodata if nodata is not None else l_nodata
+    r_nodata = nodata if nodata is not None else r_nodata
+    card = getattr(net, "card", None)
+    bit_depth = getattr(card, "bit_depth", None) or _bit_depth_of(l_img)
+    import torch
+
+    device = dev if dev is not None else next((p.device for p in net.parameters()), torch.device("cpu"))
+    was_training = net.training
+    net.eval().to(device)
+    try:
+        views = predict_views(net, l_img, r_img, device=device, steps=steps, want_lr=confidence, nodata=l_nodata,
+                              tile=tile, overlap=overlap, max_whole_pixels=max_whole_pixels, bit_depth=bit_depth)
+    finally:
+        net.train(was_training)
+    left_has = data_mask(l_img, l_nodata)
+    disp = np.array(views["left"], dtype=np.float32)
+    disp[~left_has] = np.nan
+    if not confidence:
+        return disp
+    right_has = data_mask(r_img, r_nodata)
+    d_right = np.where(right_has, views["right"], np.nan).astype(np.float32)
+    disp_range = tuple(int(v) for v in net.disp_range) if getattr(net, "disp_range", None) is not None else None
+    validity, conf = lr_products(disp, d_right, left_has, right_has, disp_range=disp_range,
+                                 network_confidence=views.get("confidence"), threshold=lr_threshold)
+    return Prediction(disp, conf, validity)
+
+
+def _shape(given, image: np.ndarray) -> tuple[int, ...]:
+    """The shape as the caller gave it (an array's own, a file's H×W×C)."""
+    return image.shape if isinstance(given, (str, Path)) else np.shape(given)
+
+
+def _bit_depth_of(array: np.ndarray) -> int:
+    if array.dtype == np.uint8 or array.dtype == np.bool_:
+        return 8
+    top = float(np.nanmax(array)) if array.size else 0.0
+    return 8 if top <= 255 else 11 if top <= 2047 else 12 if top <= 4095 else 16
+
+
+__all__ = ["predict", "Prediction", "predict_views"]

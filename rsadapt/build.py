@@ -1,13 +1,14 @@
 """Building a registered architecture: registry entry → validated arguments → factory → the network,
 with what every network rsadapt builds carries (``arch_name``, ``arch_kwargs``, ``capabilities``, the
-numpy-input check, the band refit on load). No zoo, no adapter: those call this, never the reverse.
+input check before its forward — tensors, a B×C×H×W pair of one shape, its band count —, the band
+refit on load). No zoo, no adapter: those call this, never the reverse.
 """
 from __future__ import annotations
 
 import inspect
 from typing import Any
 
-from .checks import check_disp_range, check_in_chans, check_tensor_inputs
+from .checks import check_disp_range, check_in_chans, check_network_inputs
 from .errors import RsadaptError
 from .plugins import get_host
 from .registry import ArchEntry
@@ -54,7 +55,7 @@ def build_network(name: str, *, disp_range=None, in_chans: int | None = None, **
     network.arch_kwargs = {**dict(kwargs), **dict(getattr(network, "resolved_arch_kwargs", None) or {})}
     network.capabilities = caps
     if hasattr(network, "register_forward_pre_hook"):
-        network.register_forward_pre_hook(check_tensor_inputs, with_kwargs=True)
+        network.register_forward_pre_hook(check_network_inputs, with_kwargs=True)
     if hasattr(network, "register_load_state_dict_pre_hook"):
         from .nn.weights import refit_bands_on_load
 

@@ -67,3 +67,14 @@ def check_tensor_inputs(module, args, kwargs=None, *, strict: bool = False) -> N
             kind = f"{type(value).__module__}.{type(value).__name__}".removeprefix("builtins.")
             raise RsadaptError(f"{type(module).__name__} takes torch tensors B×C×H×W, got {kind}; for numpy "
                                f"images (H×W or H×W×C) use rsadapt.predict(model, left, right)")
+
+
+def check_network_inputs(module, args, kwargs=None) -> None:
+    """Forward pre-hook of every network the registry builds: tensors (not numpy), B×C×H×W of one shape,
+    the band count the network was built for — checked once here, before any plugin code runs."""
+    check_tensor_inputs(module, args, kwargs)
+    values = (list(args) + list((kwargs or {}).values()))[:2]
+    if len(values) == 2 and all(hasattr(v, "dim") for v in values):
+        in_chans = getattr(module, "in_chans", None)
+        check_stereo_pair(values[0], values[1], in_chans if isinstance(in_chans, int) else None,
+                          where=getattr(module, "arch_name", "") or type(module).__name__)

@@ -1,5 +1,13 @@
-"""Every registered architecture, through its ``*_tiny`` variant: the StereoOutput contract on a signed
-(or, for positive-only networks, a positive) range, gradients, train/eval outputs.
+"""The contracts every registered network keeps, parametrised over the registry (timm's way: a new
+plugin or variant is in every test at once, at a capped size).
+
+- through each family's ``*_tiny`` variant: the StereoOutput contract on a signed (or, for
+  positive-only networks, a positive) range, gradients, train/eval outputs;
+- for every variant (faithful, lite, tiny), on small inputs: bad inputs are one-line ``RsadaptError``s,
+  a 1-band model loads 3-band weights (input conv summed over bands, same prediction on gray images),
+  odd sizes come back at the input size;
+- every entry point ``pyproject.toml`` declares is loaded (a broken built-in plugin fails here, it is
+  not silently missing from the parametrisation).
 
 A network whose parameters cannot receive a gradient by design (e.g. a reproduced defect of the
 original) lists their names in ``model.nondifferentiable_parameters``.
@@ -7,12 +15,18 @@ original) lists their names in ``model.nondifferentiable_parameters``.
 from __future__ import annotations
 
 import math
+import tomllib
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 import rsadapt
 from rsadapt.errors import RsadaptError
+from rsadapt.nn import input_convs
+
+PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
 
 VARIANT_SUFFIXES = ("_lite", "_tiny")
 H, W = 64, 128
@@ -28,6 +42,7 @@ def family_of(name: str) -> str:
 # families of the plugins loaded through entry points (tests may register helper networks directly)
 _PLUGINS = {p.name for p in rsadapt.list_plugins() if p.status == "loaded"}
 FAMILIES = sorted({family_of(n) for n in rsadapt.list_models() if rsadapt.model_entry(n).plugin in _PLUGINS})
+VARIANTS = sorted(n for n in rsadapt.list_models() if rsadapt.model_entry(n).plugin in _PLUGINS)
 
 
 def tiny_or_skip(family: str) -> str:
@@ -150,3 +165,105 @@ def test_variants_share_capabilities_and_loss_weights(family):
     assert entries
     assert len({e.capabilities.signed_range for e in entries}) == 1
     assert len({e.loss_weights for e in entries}) == 1
+
+
+# -- the registry as pyproject.toml declares it ------------------------------------------------------
+def declared_entry_points() -> dict[str, str]:
+    return tomllib.loads(PYPROJECT.read_text())["project"]["entry-points"]["rsadapt"]
+
+
+def test_every_declared_entry_point_is_loaded():
+    declared = declared_entry_points()
+    infos = {p.name: p for p in rsadapt.list_plugins()}
+    problems = [f"{name}: {infos[name].status} {infos[name].error}" if name in infos else f"{name}: not found "
+                f"(reinstall: pip install -e .)" for name in declared
+                if name not in infos or infos[name].status != "loaded"]
+    assert not problems, problems
+    assert {infos[n].module for n in declared} == set(declared.values())
+    network_plugins = {n for n in declared if n != "datasets"}
+    assert network_plugins <= {rsadapt.model_entry(v).plugin for v in VARIANTS}, "a network plugin registers nothing"
+
+
+# -- every variant, small inputs ---------------------------------------------------------------------
+SMALL = (37, 75)  # not a multiple of any divisor: every network pads and crops back
+
+
+def _build(name: str, in_chans: int = 3, seed: int = 0, **kwargs):
+    torch.manual_seed(seed)
+    caps = rsadapt.model_entry(name).capabilities
+    return rsadapt.create_model(name, disp_range=range_for(caps), in_chans=in_chans, **kwargs).eval()
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_bad_inputs_are_one_line_errors(name):
+    caps = rsadapt.model_entry(name).capabilities
+    good = range_for(caps)
+    for bad_range in [(8, 8), (10, -2), (0.5, 4), "wide", (float("nan"), 4)]:
+        with pytest.raises(RsadaptError) as info:
+            rsadapt.create_model(name, disp_range=bad_range)
+        assert "\n" not in str(info.value)
+    for bad_bands in (0, -1, 2.5, True):
+        with pytest.raises(RsadaptError, match="in_chans"):
+            rsadapt.create_model(name, disp_range=good, in_chans=bad_bands)
+    with pytest.raises(RsadaptError, match="unknown argument"):
+        rsadapt.create_model(name, disp_range=good, no_such_option=1)
+    model = _build(name)
+    h, w = SMALL
+    x = torch.zeros(1, 3, h, w)
+    cases = [
+        ((torch.zeros(1, 1, h, w), torch.zeros(1, 1, h, w)), "in_chans=3"),     # wrong band count
+        ((x, torch.zeros(1, 3, h, w + 16)), "one shape"),                       # views of two sizes
+        ((x[0], x[0]), "B×C×H×W"),                                              # no batch axis
+        ((np.zeros((h, w, 3), np.float32), np.zeros((h, w, 3), np.float32)), "rsadapt.predict"),  # numpy
+    ]
+    for (left, right), message in cases:
+        with pytest.raises(RsadaptError, match=message) as info:
+            model(left, right)
+        assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_one_band_model_loads_three_band_weights(name):
+    rgb = _build(name, in_chans=3, seed=1)
+    for m in rgb.modules():  # non-trivial BN statistics, so the comparison means something
+        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    gray = _build(name, in_chans=1, seed=2)
+    gray.load_state_dict(rgb.state_dict(), strict=True)
+    source = rgb.state_dict()
+    for conv in input_convs(gray):
+        weight = gray.state_dict()[conv.key]
+        assert weight.shape[1] == conv.lead + conv.groups, conv
+        src = source[conv.key]
+        for g in range(conv.groups):  # every band block summed, the band-free lead channels kept
+            block = src[:, conv.lead + 3 * g: conv.lead + 3 * (g + 1)].sum(1, keepdim=True)
+            assert torch.allclose(weight[:, conv.lead + g: conv.lead + g + 1], block, atol=1e-6), conv.key
+        assert torch.equal(weight[:, :conv.lead], src[:, :conv.lead])
+    torch.manual_seed(3)
+    left, right = torch.randn(1, 1, *SMALL), torch.randn(1, 1, *SMALL)
+    with torch.inference_mode():
+        d_rgb = rgb(left.expand(-1, 3, -1, -1), right.expand(-1, 3, -1, -1)).disparity
+        d_gray = gray(left, right).disparity
+    assert d_gray.shape == (1, 1, *SMALL)
+    # float noise only (a cascade may pick another candidate at a handful of pixels: the median)
+    assert (d_gray - d_rgb).abs().median() < 1e-3
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_odd_sizes_come_back_at_the_input_size(name):
+    model = _build(name)
+    lo, hi = model.disp_range
+    h, w = SMALL
+    torch.manual_seed(4)
+    with torch.inference_mode():
+        out = model(torch.randn(1, 3, h, w), torch.randn(1, 3, h, w))
+    assert out.disparity.shape == (1, 1, h, w) and torch.isfinite(out.disparity).all()
+    for p in out.multiscale:
+        assert p.disparity.shape[-2:] == (math.ceil(h / p.scale), math.ceil(w / p.scale)), p.name
+    if name.endswith("_tiny"):  # train mode: every output the losses use, cropped to ceil(size / scale)
+        model.train()
+        out = model(torch.randn(2, 3, h, w), torch.randn(2, 3, h, w))
+        assert out.disparity.shape == (2, 1, h, w)
+        for p in out.multiscale:
+            assert p.disparity.shape[-2:] == (math.ceil(h / p.scale), math.ceil(w / p.scale)), p.name

@@ -4,7 +4,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+import rasterio
 import tifffile
+from affine import Affine
 
 from rsadapt.errors import RsadaptError
 from rsadapt.io import (image_info, open_raster, read_disparity, read_georef, read_image, read_kitti_png,
@@ -39,14 +41,18 @@ def test_disparity_tiff_round_trip_with_nodata_and_georef(tmp_path):
     back = read_disparity(path)  # nodata from the GDAL_NODATA tag
     assert np.array_equal(np.isnan(back), np.isnan(d))
     assert np.array_equal(back[~np.isnan(d)], d[~np.isnan(d)]) and back[3, 4] == 0.0
-    georef = read_georef(path)
-    assert georef == {**GEOREF, "GDAL_NODATA": "-999"}
+    georef = read_georef(path)  # GDAL wrote the CRS its own way (more GeoKeys), the same place on Earth
+    assert georef["GDAL_NODATA"] == "-999" and georef["ModelTiepoint"] == GEOREF["ModelTiepoint"]
+    assert georef["ModelPixelScale"] == GEOREF["ModelPixelScale"] and "WGS 84 / UTM zone 17N" in georef["GeoAsciiParams"]
+    with rasterio.open(path) as ds:
+        assert ds.crs.to_epsg() == 32617 and ds.transform == Affine(0.3, 0, 435000.0, 0, -0.3, 3354000.0)
+        assert ds.nodata == -999 and ds.profile["tiled"]
     info = image_info(path)
     assert (info.height, info.width, info.bands, info.dtype, info.bit_depth, info.nodata) == (20, 30, 1, "float32", 32, -999)
     # Carry the tags to a derived product with another nodata: ours wins over the input's.
     out = tmp_path / "carried.tif"
     write_disparity_tiff(out, np.zeros((20, 30)), nodata=float("nan"), georef=georef)
-    assert read_georef(out) == {**GEOREF, "GDAL_NODATA": "nan"}
+    assert read_georef(out) == {**georef, "GDAL_NODATA": "nan"}
 
 
 def test_read_disparity_explicit_nodata_overrides(tmp_path):
@@ -210,9 +216,13 @@ def test_missing_and_unsupported(tmp_path):
         read_image(tmp_path / "broken.png")
 
 
-@pytest.mark.parametrize("kind, mode", [("raw", "memmap"), ("strips", "segments"), ("tiles", "segments"),
-                                        ("planar_strips", "segments"), ("pages", "whole"), ("raw_pages", "memmap")])
-def test_open_raster_windows(tmp_path, kind, mode):
+@pytest.mark.parametrize("engine", ["auto", "tifffile"])
+@pytest.mark.parametrize("kind, mode", [("raw", "memmap"), ("strips", "gdal"), ("tiles", "gdal"),
+                                        ("planar_strips", "gdal"), ("pages", "whole"), ("raw_pages", "memmap")])
+def test_open_raster_windows(tmp_path, kind, mode, engine):
+    """Compressed single-image TIFFs are read by GDAL; tifffile decodes the same segments when asked."""
+    if engine == "tifffile" and mode == "gdal":
+        mode = "segments"
     img = np.random.default_rng(6).integers(0, 4096, (70, 90, 4), dtype=np.uint16)
     path = tmp_path / f"{kind}.tif"
     planes = np.moveaxis(img, 2, 0)
@@ -229,7 +239,7 @@ def test_open_raster_windows(tmp_path, kind, mode):
         tifffile.imwrite(path, planes, photometric="minisblack", compression="deflate")
     else:
         tifffile.imwrite(path, planes, photometric="minisblack")
-    with open_raster(path) as raster:
+    with open_raster(path, engine=engine) as raster:
         assert raster.mode == mode and raster.shape == (70, 90, 4) and raster.dtype == np.uint16
         for y0, y1, x0, x1 in [(0, 70, 0, 90), (5, 41, 30, 67), (63, 70, 89, 90), (31, 33, 31, 33)]:
             assert np.array_equal(raster.read_window(y0, y1, x0, x1), img[y0:y1, x0:x1])

@@ -10,7 +10,10 @@ PNG_SUFFIXES = (".png",)
 JPEG_SUFFIXES = (".jpg", ".jpeg")
 PFM_SUFFIXES = (".pfm",)
 NUMPY_SUFFIXES = (".npz", ".npy")
-IMAGE_SUFFIXES = TIFF_SUFFIXES + PNG_SUFFIXES + JPEG_SUFFIXES + PFM_SUFFIXES + NUMPY_SUFFIXES
+# Read by GDAL (rasterio): JPEG2000 (Pléiades, Sentinel-2), NITF (WorldView, military), VRT mosaics and band
+# stacks, ERDAS Imagine, DigitalGlobe tile lists.
+GDAL_SUFFIXES = (".jp2", ".j2k", ".ntf", ".nitf", ".vrt", ".img", ".til")
+IMAGE_SUFFIXES = TIFF_SUFFIXES + PNG_SUFFIXES + JPEG_SUFFIXES + PFM_SUFFIXES + NUMPY_SUFFIXES + GDAL_SUFFIXES
 
 
 def existing_file(path) -> Path:

@@ -1,36 +1,77 @@
 """Windowed reading of scenes too large to load whole.
 
-Three strategies, picked per file: an uncompressed contiguous TIFF is memory-mapped (a window touches only
-its own bytes); a compressed single-page TIFF decodes only the strips / tiles the window overlaps; anything
-else (multi-page compressed series, non-TIFF formats) is read whole once and sliced (``mode == "whole"``).
+Four strategies, picked per file (``Raster.mode``): an uncompressed contiguous TIFF is memory-mapped
+(``memmap``: a window touches only its own bytes); a compressed or bit-packed single-image TIFF and every
+GDAL format (JPEG2000, NITF, VRT...) are read window by window by GDAL (``gdal``: only the blocks the window
+overlaps are decoded, JPEG2000 by its own tiles); with ``engine="tifffile"`` (or when GDAL cannot open a
+TIFF) tifffile decodes the overlapped strips / tiles itself (``segments``); anything else (multi-page
+compressed series, PNG/PFM/NPZ) is read whole once and sliced (``whole``).
 """
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 import tifffile
 
 from ..errors import RsadaptError
-from ._common import TIFF_SUFFIXES, existing_file, suffix_of
+from ._common import GDAL_SUFFIXES, TIFF_SUFFIXES, existing_file, suffix_of
 from .readers import read_image
-from .tiff import _one_line, check_tiff_sizes, hwc_order, tifffile_messages, to_hwc
+from .tiff import (_one_line, check_engine, check_tiff_sizes, gdal_decodes, gdal_series_layout, hwc_order,
+                   tifffile_messages, to_hwc)
 
 
 class Raster:
-    """A lazily read H×W×C image; use :func:`open_raster`. ``mode`` is ``memmap``, ``segments`` or ``whole``."""
+    """A lazily read H×W×C image; use :func:`open_raster`. ``mode`` is ``memmap``, ``gdal``, ``segments`` or
+    ``whole``. ``read_window`` may be called from several threads."""
 
-    def __init__(self, path):
+    def __init__(self, path, engine: str = "auto"):
         self.path = existing_file(path)
+        self.engine = check_engine(engine)
         self._tif = None
         self._memmap = None
         self._whole = None
         self._page = None
-        if suffix_of(self.path) in TIFF_SUFFIXES:
+        self._ds = None
+        self._lock = threading.Lock()
+        suffix = suffix_of(self.path)
+        if suffix in TIFF_SUFFIXES:
             self._open_tiff()
+        elif suffix in GDAL_SUFFIXES:
+            self._open_gdal()
         else:
             self._whole = read_image(self.path)
             self.mode = "whole"
             self.shape = self._whole.shape
             self.dtype = self._whole.dtype
+
+    def _open_gdal(self, series=None) -> bool:
+        """Open the file with GDAL (``mode == "gdal"``); with a tifffile ``series``, only when GDAL sees the
+        same image (else False and tifffile reads it)."""
+        from .gdal import _quiet, dataset_layout
+
+        with _quiet() as rasterio:
+            try:
+                ds = rasterio.open(self.path)
+            except Exception as exc:  # noqa: BLE001
+                if series is not None:
+                    return False
+                raise RsadaptError(f"cannot read image {self.path}: {_one_line(exc)}") from None
+        try:
+            if series is not None:
+                layout = gdal_series_layout(ds, series, self.path)
+                if layout is None:
+                    ds.close()
+                    return False
+                self.shape, self.dtype = layout
+            else:
+                self.shape, self.dtype = dataset_layout(ds, self.path)
+        except BaseException:
+            ds.close()
+            raise
+        self._ds = ds
+        self.mode = "gdal"
+        return True
 
     def _open_tiff(self) -> None:
         with tifffile_messages(self.path):
@@ -61,6 +102,12 @@ class Raster:
         self.shape = (series.shape[yi], series.shape[xi], int(np.prod([series.shape[i] for i in rest])) if rest else 1)
         self.dtype = np.dtype(series.dtype)
         page = series.pages[0] if len(series.pages) == 1 else None
+        if self.engine == "rasterio" or (self.engine == "auto" and series.dataoffset is None and
+                                         gdal_decodes(series, "auto")):
+            if gdal_decodes(series, self.engine) and self._open_gdal(series):
+                return
+            if self.engine == "rasterio":
+                raise RsadaptError(f"cannot read TIFF {self.path} with GDAL: it does not see the image tifffile sees")
         if series.dataoffset is not None:  # uncompressed and contiguous on disk
             self._memmap = tifffile.memmap(self.path, series=0, mode="r")
             self.mode = "memmap"
@@ -86,12 +133,21 @@ class Raster:
             raise RsadaptError(f"window rows [{y0}, {y1}) cols [{x0}, {x1}) outside {self.path} of size {h}x{w}")
         if self._whole is not None:
             return self._whole[y0:y1, x0:x1].copy()
+        if self._ds is not None:
+            from .gdal import read_window
+
+            with self._lock:
+                try:
+                    return read_window(self._ds, y0, y1, x0, x1, self.shape, self.dtype)
+                except Exception as exc:  # noqa: BLE001 - a corrupt block
+                    raise RsadaptError(f"cannot read {self.path}: {_one_line(exc)}") from None
         if self._memmap is not None:
             yi, xi, _ = hwc_order(self._axes)
             index = [slice(None)] * self._memmap.ndim
             index[yi], index[xi] = slice(y0, y1), slice(x0, x1)
             return np.ascontiguousarray(to_hwc(self._guarded(lambda: self._memmap[tuple(index)]), self._axes))
-        return self._guarded(lambda: self._read_segments(y0, y1, x0, x1))
+        with self._lock:
+            return self._guarded(lambda: self._read_segments(y0, y1, x0, x1))
 
     def _read_segments(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
         page = self._page
@@ -131,6 +187,9 @@ class Raster:
 
     def close(self) -> None:
         self._memmap = None
+        if self._ds is not None:
+            self._ds.close()
+            self._ds = None
         if self._tif is not None:
             self._tif.close()
             self._tif = None
@@ -145,6 +204,7 @@ class Raster:
         return f"Raster({str(self.path)!r}, shape={self.shape}, dtype={self.dtype}, mode={self.mode!r})"
 
 
-def open_raster(path) -> Raster:
-    """A :class:`Raster` for windowed reads (``with open_raster(p) as r: r.read_window(y0, y1, x0, x1)``)."""
-    return Raster(path)
+def open_raster(path, engine: str = "auto") -> Raster:
+    """A :class:`Raster` for windowed reads (``with open_raster(p) as r: r.read_window(y0, y1, x0, x1)``);
+    ``engine`` (``auto``, ``tifffile``, ``rasterio``) picks who decodes a TIFF."""
+    return Raster(path, engine)

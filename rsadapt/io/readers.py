@@ -7,7 +7,7 @@ import zipfile
 import numpy as np
 
 from ..errors import RsadaptError
-from ._common import (JPEG_SUFFIXES, NUMPY_SUFFIXES, PFM_SUFFIXES, PNG_SUFFIXES, TIFF_SUFFIXES,
+from ._common import (GDAL_SUFFIXES, JPEG_SUFFIXES, NUMPY_SUFFIXES, PFM_SUFFIXES, PNG_SUFFIXES, TIFF_SUFFIXES,
                       existing_file, suffix_of)
 from .pfm import read_pfm, read_pfm_header
 from .png import png_header, read_cv2_image, read_kitti_png
@@ -41,11 +41,18 @@ def _hwc(a: np.ndarray, path) -> np.ndarray:
     raise RsadaptError(f"{path}: expected an H×W or H×W×C array, got shape {a.shape}")
 
 
-def read_image(path) -> np.ndarray:
-    """Any supported file as an H×W×C array in its stored dtype (PNG/JPEG channels in RGB order)."""
+def read_image(path, engine: str = "auto") -> np.ndarray:
+    """Any supported file as an H×W×C array in its stored dtype (PNG/JPEG channels in RGB order).
+
+    TIFFs are decoded by tifffile or GDAL (``engine="auto"`` picks the faster, see :mod:`rsadapt.io.tiff`);
+    JPEG2000, NITF, VRT, IMG and TIL files by GDAL."""
     suffix = suffix_of(path)
     if suffix in TIFF_SUFFIXES:
-        return read_tiff_with_tags(path)[0]
+        return read_tiff_with_tags(path, engine)[0]
+    if suffix in GDAL_SUFFIXES:
+        from .gdal import read_gdal
+
+        return read_gdal(path)[0]
     if suffix in PNG_SUFFIXES + JPEG_SUFFIXES:
         return read_cv2_image(path)
     if suffix in PFM_SUFFIXES:
@@ -58,6 +65,10 @@ def image_info(path) -> ImageInfo:
     suffix = suffix_of(path)
     if suffix in TIFF_SUFFIXES:
         return tiff_info(path)
+    if suffix in GDAL_SUFFIXES:
+        from .gdal import gdal_info
+
+        return gdal_info(path)
     if suffix in PNG_SUFFIXES:
         h, w, c, bits = png_header(path)
         return ImageInfo(h, w, c, "uint16" if bits == 16 else "uint8", bits, format="png")
@@ -88,7 +99,7 @@ def read_disparity(path, nodata: float | None = None) -> np.ndarray:
     """Float32 H×W disparity with NaN wherever it is invalid.
 
     Invalid = non-finite (NaN, ±inf) or equal to ``nodata``. With ``nodata=None`` a TIFF's GDAL_NODATA
-    tag is used when present. KITTI 16-bit PNGs are decoded as value/256 with 0 = nodata; an 8-bit PNG
+    tag (or a GDAL format's nodata) is used when present. KITTI 16-bit PNGs are decoded as value/256 with 0 = nodata; an 8-bit PNG
     is refused (its scale is unknown).
     """
     suffix = suffix_of(path, what="disparity")
@@ -96,6 +107,10 @@ def read_disparity(path, nodata: float | None = None) -> np.ndarray:
     if suffix in TIFF_SUFFIXES:
         arr, georef = read_tiff_with_tags(path)
         tag_nodata = parse_nodata_text(georef.get("GDAL_NODATA"), str(path))
+    elif suffix in GDAL_SUFFIXES:
+        from .gdal import read_gdal
+
+        arr, tag_nodata = read_gdal(path, "disparity")
     elif suffix in PNG_SUFFIXES:
         if png_header(path)[3] != 16:
             raise RsadaptError(f"disparity PNG {path} is not 16-bit: only KITTI 16-bit PNGs (value/256) are supported")

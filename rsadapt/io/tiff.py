@@ -1,11 +1,19 @@
-"""TIFF / GeoTIFF through tifffile: images as H×W×C in their native dtype, float32 disparity with a nodata
-tag, and the GeoTIFF tags carried from an input to an output."""
+"""TIFF / GeoTIFF: images as H×W×C in their native dtype, float32 disparity with a nodata tag, and the GeoTIFF
+tags (georeference, RPCs, GDAL metadata) carried from an input to an output.
+
+Two engines share the work. tifffile parses every header (the size checks below run before a pixel is
+decoded) and decodes uncompressed images, which it memory-maps faster than GDAL reads them; GDAL (rasterio)
+decodes compressed and bit-packed single-image TIFFs (2-3x faster than tifffile for deflate, and the only one
+of the two here with LZW, ZSTD, JPEG, LERC and 11/12-bit packing) and writes every GeoTIFF: tiled, deflate,
+cloud-optimized on request. ``benchmarks/bench_io.py`` measures both.
+"""
 from __future__ import annotations
 
 import io as _bytesio
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,7 +23,7 @@ from ..errors import RsadaptError
 from ..utils import atomic_write_bytes
 from ._common import existing_file, output_path
 
-# GeoTIFF (and GDAL's nodata) tags carried from inputs to outputs: code -> (name, TIFF data type).
+# GeoTIFF (and GDAL's metadata, nodata and RPC) tags carried from inputs to outputs: code -> (name, TIFF data type).
 GEO_TAGS: dict[int, tuple[str, str]] = {
     33550: ("ModelPixelScale", "d"),
     33922: ("ModelTiepoint", "d"),
@@ -23,7 +31,9 @@ GEO_TAGS: dict[int, tuple[str, str]] = {
     34735: ("GeoKeyDirectory", "H"),
     34736: ("GeoDoubleParams", "d"),
     34737: ("GeoAsciiParams", "s"),
+    42112: ("GDAL_METADATA", "s"),
     42113: ("GDAL_NODATA", "s"),
+    50844: ("RPCCoefficient", "d"),
 }
 _GEO_CODES = {name: code for code, (name, _) in GEO_TAGS.items()}
 GDAL_NODATA = 42113
@@ -196,18 +206,68 @@ def parse_nodata_text(text, where: str) -> float | None:
         raise RsadaptError(f"GDAL_NODATA tag {text!r} of {where} is not a number") from None
 
 
-def read_tiff(path) -> np.ndarray:
-    """The first image of a TIFF as H×W×C in its stored dtype (8/16-bit, float32…; contig or planar)."""
-    with open_tiff(path) as tif:
-        series = tif.series[0]
-        return to_hwc(series.asarray(), series.axes)
+ENGINES = ("auto", "tifffile", "rasterio")
 
 
-def read_tiff_with_tags(path) -> tuple[np.ndarray, dict[str, Any]]:
-    """``(H×W×C array, georef dict)`` in one open."""
+def check_engine(engine: str) -> str:
+    if engine not in ENGINES:
+        raise RsadaptError(f"unknown raster engine {engine!r} (one of {', '.join(ENGINES)})")
+    return engine
+
+
+def gdal_decodes(series, engine: str = "auto") -> bool:
+    """Whether GDAL rather than tifffile should decode ``series``: ``auto`` picks GDAL for a single-image
+    series that is compressed or bit-packed (11/12-bit); a multi-page series (one band per page) stays
+    with tifffile, which stacks its pages."""
+    if check_engine(engine) != "auto":
+        return engine == "rasterio" and len(series.pages) == 1
+    if len(series.pages) != 1 or getattr(series.pages[0], "imagedepth", 1) != 1:
+        return False
+    page = series.pages[0]
+    bits = page.bitspersample
+    bits = max(bits) if isinstance(bits, tuple) else bits
+    return int(getattr(page, "compression", 1)) != 1 or int(bits) not in (8, 16, 32, 64)
+
+
+def gdal_series_layout(ds, series, path):
+    """``(shape, dtype)`` of the dataset GDAL opened when it matches tifffile's reading of the series
+    (the same H×W×C and dtype), else ``None`` (tifffile then decodes it)."""
+    from .gdal import dataset_layout
+
+    yi, xi, rest = hwc_order(series.axes)
+    want = (int(series.shape[yi]), int(series.shape[xi]), int(np.prod([series.shape[i] for i in rest])) if rest else 1)
+    try:
+        shape, dtype = dataset_layout(ds, path)
+    except RsadaptError:
+        return None
+    return (shape, dtype) if shape == want and dtype == np.dtype(series.dtype) else None
+
+
+def _decode(tif, path, engine: str) -> np.ndarray:
+    series = tif.series[0]
+    if gdal_decodes(series, engine):
+        from .gdal import open_dataset_or_none, read_window
+
+        with open_dataset_or_none(path, "TIFF") as ds:
+            layout = gdal_series_layout(ds, series, path) if ds is not None else None
+            if layout is not None:
+                return read_window(ds, 0, layout[0][0], 0, layout[0][1], *layout)
+        if engine == "rasterio":
+            raise RsadaptError(f"cannot read TIFF {path} with GDAL: it does not see the image tifffile sees")
+    return to_hwc(series.asarray(), series.axes)  # multi-page series, or a TIFF GDAL reads differently
+
+
+def read_tiff(path, engine: str = "auto") -> np.ndarray:
+    """The first image of a TIFF as H×W×C in its stored dtype (8/11/12/16-bit, float32…; contig or planar)."""
+    return read_tiff_with_tags(path, engine)[0]
+
+
+def read_tiff_with_tags(path, engine: str = "auto") -> tuple[np.ndarray, dict[str, Any]]:
+    """``(H×W×C array, georef dict)``; the header is parsed (and checked) once by tifffile, the pixels are
+    decoded by the engine :func:`gdal_decodes` picks (``engine="tifffile"`` / ``"rasterio"`` forces one)."""
+    check_engine(engine)
     with open_tiff(path) as tif:
-        series = tif.series[0]
-        return to_hwc(series.asarray(), series.axes), _georef_of(tif.pages[0])
+        return _decode(tif, existing_file(path), engine), _georef_of(tif.pages[0])
 
 
 def tiff_info(path) -> ImageInfo:
@@ -225,10 +285,48 @@ def tiff_info(path) -> ImageInfo:
                          nodata=parse_nodata_text(georef.get("GDAL_NODATA"), str(path)), format="tiff")
 
 
+# GDAL reads georeference from files beside a TIFF too (WorldView's .RPB, ESRI world files, PAM .aux.xml).
+_SIDECARS = (".RPB", ".rpb", "_RPC.TXT", "_rpc.txt", ".tfw", ".TFW", ".tifw", ".wld", ".aux.xml")
+_TAG_GROUPS = {"geo": ("ModelPixelScale", "ModelTiepoint", "ModelTransformation", "GeoKeyDirectory",
+                       "GeoDoubleParams", "GeoAsciiParams"),
+               "rpc": ("RPCCoefficient",), "metadata": ("GDAL_METADATA",), "nodata": ("GDAL_NODATA",)}
+
+
+def _sidecars(p) -> bool:
+    p = Path(p)
+    names = [p.with_suffix(s) for s in _SIDECARS[:2] + _SIDECARS[4:8]] + \
+        [p.with_name(p.stem + s) for s in _SIDECARS[2:4]] + [p.with_name(p.name + ".aux.xml")]
+    return any(n.is_file() for n in names)
+
+
 def read_georef(path) -> dict[str, Any]:
-    """GeoTIFF tags of a TIFF (``{}`` when it has none), keyed by the names of :data:`GEO_TAGS`."""
+    """The GeoTIFF tags (names of :data:`GEO_TAGS`) describing ``path`` on Earth; ``{}`` when it has none.
+
+    A TIFF's own tags are returned as stored (read by tifffile); what GDAL finds in a sidecar (``.RPB``,
+    ``_RPC.TXT``, world file, ``.aux.xml``) fills the groups the file lacks. For JPEG2000, NITF, VRT and the
+    other GDAL formats the tags are those GDAL writes for the dataset: CRS, transform or GCPs, RPCs
+    (RPCCoefficient, tag 50844), dataset metadata (GDAL_METADATA, 42112) and nodata (GDAL_NODATA)."""
+    from ._common import GDAL_SUFFIXES, suffix_of
+
+    suffix = Path(path).suffix.lower()
+    if suffix in GDAL_SUFFIXES:
+        from .gdal import read_dataset_georef
+
+        return read_dataset_georef(path)
+    if suffix not in (".tif", ".tiff"):
+        suffix_of(path)  # an unsupported extension is an error; PNG/PFM/NPZ carry no georeference
+        existing_file(path)
+        return {}
     with open_tiff(path, whole=False) as tif:
-        return _georef_of(tif.pages[0])
+        georef = _georef_of(tif.pages[0])
+    if _sidecars(path):
+        from .gdal import read_dataset_georef
+
+        seen = read_dataset_georef(path)
+        for names in _TAG_GROUPS.values():
+            if not any(n in georef for n in names):
+                georef.update({n: seen[n] for n in names if n in seen})
+    return georef
 
 
 def georef_extratags(georef: dict[str, Any] | None, *, nodata: float | None = None) -> list[tuple]:
@@ -266,27 +364,46 @@ def _write(path, data: np.ndarray, **kwargs) -> None:
     atomic_write_bytes(output_path(path), buf.getvalue())
 
 
-# Compression 8 ("Adobe deflate") is the deflate code GDAL and libtiff write; tifffile's "deflate" is the legacy 32946.
 def write_tiff(path, image: np.ndarray, *, georef: dict | None = None, compression: str | None = "adobe_deflate",
-               planar: bool = False) -> None:
-    """Write an H×W or H×W×C image in its dtype (bands interleaved, or one plane each with ``planar``)."""
+               planar: bool = False, nodata: float | None = None, tile: int = 256, cog: bool = False) -> None:
+    """Write an H×W or H×W×C image in its dtype as a tiled GeoTIFF (bands interleaved, or one plane each
+    with ``planar``; a cloud-optimized GeoTIFF with overviews when ``cog``), carrying ``georef`` (a tag dict
+    from :func:`read_georef`: CRS, transform, RPCs, metadata) and ``nodata``. Types GDAL cannot store in a
+    GeoTIFF (float16, bool) are written by tifffile, in strips."""
+    from .gdal import GDAL_DTYPES, write_geotiff
+
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[:, :, None]
     if img.ndim != 3:
         raise RsadaptError(f"write_tiff({path}): expected H×W or H×W×C, got shape {img.shape}")
+    if img.dtype.name in GDAL_DTYPES:
+        write_geotiff(path, img, georef={k: v for k, v in (georef or {}).items() if k not in ("GDAL_NODATA", GDAL_NODATA)},
+                      nodata=nodata, tile=tile, compression=compression, planar=planar, cog=cog)
+        return
+    if cog:
+        raise RsadaptError(f"write_tiff({path}): a cloud-optimized GeoTIFF cannot hold {img.dtype.name} data")
+    # Compression 8 ("Adobe deflate") is the deflate code GDAL and libtiff write; tifffile's "deflate" is 32946.
+    if isinstance(compression, str) and compression.lower() in ("deflate", "zlib"):
+        compression = "adobe_deflate"
     photometric = "rgb" if img.shape[2] == 3 and img.dtype == np.uint8 else "minisblack"
     data = np.ascontiguousarray(np.moveaxis(img, 2, 0)) if planar else img
     if img.shape[2] == 1:
         data, planar = img[:, :, 0], False
+    georef = dict(georef or {})
+    if nodata is not None:
+        georef["GDAL_NODATA"] = format_nodata(nodata)
     _write(path, data, photometric=photometric, compression=compression,
            planarconfig=("separate" if planar else ("contig" if img.shape[2] > 1 else None)),
            extratags=georef_extratags(georef))
 
 
-def write_disparity_tiff(path, disp, nodata: float = -999.0, georef: dict | None = None) -> None:
-    """Float32 deflate TIFF of an H×W disparity; non-finite values are written as ``nodata``, which is also
-    stored in the GDAL_NODATA tag (42113). ``georef`` (e.g. from :func:`read_georef`) is carried over."""
+def write_disparity_tiff(path, disp, nodata: float = -999.0, georef: dict | None = None, *, cog: bool = False,
+                         tile: int = 256, compression: str | None = "deflate") -> None:
+    """Float32 tiled deflate GeoTIFF of an H×W disparity; non-finite values are written as ``nodata``, which
+    is also stored in the GDAL_NODATA tag (42113). ``georef`` (e.g. :func:`read_georef` of the left image,
+    any GDAL format) is carried over: CRS, transform or GCPs, RPCs and dataset metadata. ``cog`` writes a
+    cloud-optimized GeoTIFF (overviews, tiles in COG order)."""
     if type(disp).__module__.startswith("torch"):
         disp = disp.detach().cpu().numpy()
     d = np.asarray(disp, dtype=np.float32)
@@ -297,6 +414,7 @@ def write_disparity_tiff(path, disp, nodata: float = -999.0, georef: dict | None
     if nodata is None:
         nodata = float("nan")
     d = np.where(np.isfinite(d), d, np.float32(nodata)).astype(np.float32)
+    from .gdal import write_geotiff
+
     georef = {k: v for k, v in (georef or {}).items() if k not in ("GDAL_NODATA", GDAL_NODATA)}
-    _write(path, d, photometric="minisblack", compression="adobe_deflate",
-           extratags=georef_extratags(georef, nodata=nodata))
+    write_geotiff(path, d, georef=georef, nodata=float(nodata), tile=tile, compression=compression, cog=cog)

@@ -142,8 +142,6 @@ def test_image_normalisation_ignores_black_border():
 
 
 def test_native_range_change_rebuilds_with_same_weights():
-    if "hmsmnet_tiny" not in rsadapt.list_models():
-        pytest.skip("hmsmnet plugin not registered")
     net = rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16))
     model = adapt(net, disp_range=(-32, 32), normalization="image")
     assert model.network.disp_range == (-32, 32) and model.card.range_strategy == "native"
@@ -182,14 +180,10 @@ def _learn_negative_shift(arch: str, build_range, steps: int, lr: float, **kwarg
 
 
 def test_shift_strategy_learns_negative_shift_on_gwc_timm():
-    if "gwc_timm_tiny" not in rsadapt.list_models():
-        pytest.skip("gwc_timm plugin not registered")
     assert _learn_negative_shift("gwc_timm_tiny", (0, 16), steps=100, lr=2e-3) < 1.0
 
 
 def test_native_path_learns_negative_shift_on_hmsmnet():
-    if "hmsmnet_tiny" not in rsadapt.list_models():
-        pytest.skip("hmsmnet plugin not registered")
     # 300 steps at 2e-3: ~0.1 px with 1 or 2 threads (150 steps at 5e-3 was 0.95–1.98 px, thread dependent).
     # Two residual blocks: the tiny variant's ten (the faithful structure) learn this slower than the test
     # can afford; the native signed path under test is the same.

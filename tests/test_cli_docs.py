@@ -37,13 +37,7 @@ COMMANDS = _commands()
 CONFIGS = [json.loads(body) for kind, body in BLOCKS if kind == "json"]
 
 
-def _built_verbs() -> list[str]:
-    import importlib.util
-
-    return [v for v in VERB_MODULES if importlib.util.find_spec(f"rsadapt.cli.cmd_{v}")]
-
-
-@pytest.mark.parametrize("verb", _built_verbs())
+@pytest.mark.parametrize("verb", VERB_MODULES)
 def test_every_verb_has_a_section_and_an_example(verb):
     headings = [h for h in re.findall(r"^## (.+)$", TEXT, re.M)]
     assert any(f"`{verb}`" in h for h in headings), f"docs/cli.md has no section for `{verb}`"

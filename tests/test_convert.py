@@ -18,8 +18,7 @@ US3D = SHARED / "data" / "us3d-jax"
 
 
 def need(arch):
-    if arch not in rsadapt.list_models():
-        pytest.skip(f"{arch} not registered")
+    assert arch in rsadapt.list_models(), f"{arch} not registered"
 
 
 def us3d_pair(h=64, w=128):

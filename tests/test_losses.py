@@ -228,8 +228,7 @@ def test_supervised_empty_mask_is_zero_with_grad_and_errors_are_one_line():
 
 
 def test_supervised_default_weights_come_from_registry():
-    if "hmsmnet_tiny" not in rsadapt.list_models():
-        pytest.skip("hmsmnet plugin not registered")
+    assert "hmsmnet_tiny" in rsadapt.list_models(), "hmsmnet plugin not registered"
     preds = [ScalePrediction(torch.zeros(1, 1, 8 // k, 8 // k, requires_grad=True), k, f"s{k}") for k in (8, 4, 2, 1)]
     gt = torch.full((1, 1, 8, 8), 1.0)  # smooth-L1(1) = 0.5 at every scale
     res = build_loss("supervised", arch="hmsmnet_tiny")(Fixed(preds), _batch(gt))
@@ -268,8 +267,7 @@ def test_pam_terms_vanish_at_true_shift_only():
 
 
 def test_attention_loss_on_pasmnet_backpropagates_every_term():
-    if "pasmnet_tiny" not in rsadapt.list_models():
-        pytest.skip("pasmnet plugin not registered")
+    assert "pasmnet_tiny" in rsadapt.list_models(), "pasmnet plugin not registered"
     left = us3d_crop(h=32, w=64)
     right = us3d_crop(y=300, x=403, h=32, w=64)
     model = rsadapt.adapt(rsadapt.create_model("pasmnet_tiny", disp_range=(-8, 8)), normalization="image").train()

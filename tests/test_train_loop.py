@@ -175,8 +175,7 @@ def test_real_network_and_synthetic_data_through_the_cli(tmp_path, capsys):
     from rsadapt.metrics import MetricAccumulator
     from rsadapt.zoo import load_model
 
-    if "hmsmnet_tiny" not in rsadapt.list_models():
-        pytest.skip("hmsmnet plugin not available")
+    assert "hmsmnet_tiny" in rsadapt.list_models(), "hmsmnet plugin not registered"
     val_spec = "synth:us-suburban+wv3:2:100?size=64"
     cfg = {"model": {"arch": "hmsmnet_tiny"}, "adapter": {"disp_range": [-16, 16]},
            "data": {"train": "synth:us-suburban+wv3:4:0?size=64", "val": val_spec, "crop": [64, 64], "batch_size": 2},

@@ -18,8 +18,7 @@ ARCH = "hmsmnet_tiny"
 
 @pytest.fixture(scope="module")
 def adapted():
-    if ARCH not in rsadapt.list_models():
-        pytest.skip(f"{ARCH} not registered")
+    assert ARCH in rsadapt.list_models(), f"{ARCH} not registered"
     torch.manual_seed(0)
     stats = Stats(bands=3, mean=[120.0, 118.0, 110.0], std=[45.0, 42.0, 40.0], count=[10, 10, 10], bit_depth=8)
     model = adapt(rsadapt.create_model(ARCH, disp_range=(-16, 16)), stats=stats).eval()

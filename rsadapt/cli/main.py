@@ -27,14 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"rsadapt {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", parser_class=_Parser)
-    for verb in VERB_MODULES:
-        try:
-            module = importlib.import_module(f"rsadapt.cli.cmd_{verb}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"rsadapt.cli.cmd_{verb}":
-                continue  # verb not built in this checkout
-            raise
-        module.register(sub)
+    for verb in VERB_MODULES:  # every listed verb is built in: one that fails to import is a bug, not a skip
+        importlib.import_module(f"rsadapt.cli.cmd_{verb}").register(sub)
     return parser
 
 

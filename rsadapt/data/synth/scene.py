@@ -69,35 +69,85 @@ def _seed_labels(centers: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
     return dist, lut[labels]
 
 
+@dataclass
+class _Grid:
+    """The rotated road grid, in metres: ``u``/``v`` along the two street directions, ``lu``/``lv`` the
+    position inside the block past the road, ``road`` the road pixels."""
+
+    theta: float
+    u: np.ndarray
+    v: np.ndarray
+    bu: np.ndarray
+    bv: np.ndarray
+    lu: np.ndarray
+    lv: np.ndarray
+    road: np.ndarray
+    road_w: float
+    inner_u: float
+    inner_v: float
+
+
+@dataclass
+class _Lots:
+    """Each block cut into lots (``lot``: the pixel's lot index), and the building each lot holds."""
+
+    lot: np.ndarray
+    n_lots: int
+    occupied_px: np.ndarray
+    du: np.ndarray            # position relative to the building centre (m)
+    dv: np.ndarray
+    hu: np.ndarray            # building half sizes (m)
+    hv: np.ndarray
+    inside: np.ndarray        # building pixels
+    big_flat: np.ndarray      # large flat roofs …
+    units: np.ndarray         # … and where their rooftop units stand
+    height: np.ndarray        # building height above the terrain (m), 0 off buildings
+    building: np.ndarray      # building id (0 = none)
+
+
 def make_scene(rng: np.random.Generator, region: RegionPreset, shape: tuple[int, int], gsd: float) -> Scene:
+    """One scene; the random draws happen in the order of the steps below (a seed's scene never changes)."""
+    grid = _road_grid(rng, region, shape, gsd)
+    terrain = region.terrain_relief * fbm(rng, shape, 220 / gsd, octaves=3)
+    terrain -= terrain.min()
+    lots = _buildings(rng, region, grid)
+    material = _materials(rng, region, grid, lots)
+    albedo, lane_centre = _object_albedo(rng, region, grid, lots, material)
+    surface = _trees(rng, region, grid, lots, material, albedo, gsd)
+    _fine_texture(rng, lots.inside, albedo, gsd)
+    cars = _cars(rng, grid, lane_centre, gsd)
+    dsm = (terrain + surface).astype(np.float32)
+    return Scene(dsm, terrain.astype(np.float32), material, albedo.astype(np.float32), lots.building, grid.theta,
+                 cars, gsd)
+
+
+def _road_grid(rng, region: RegionPreset, shape, gsd: float) -> _Grid:
+    """Roads on a rotated grid; block sizes vary per row/column of blocks."""
     H, W = shape
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32) * gsd  # metres
     theta = float(rng.uniform(0, np.pi / 2))
     ct, st = float(np.cos(theta)), float(np.sin(theta))
     u = xx * ct + yy * st + float(rng.uniform(0, 1000))
     v = -xx * st + yy * ct + float(rng.uniform(0, 1000))
-
-    # roads: a grid; block sizes vary per row/column of blocks
     bu_len = float(rng.uniform(*region.block))
     bv_len = float(rng.uniform(*region.block) * rng.uniform(0.6, 1.0))
     road_w = float(rng.uniform(*region.road_width))
     bu, bv = np.floor(u / bu_len), np.floor(v / bv_len)
     lu, lv = u - bu * bu_len, v - bv * bv_len  # position inside the block (m)
     road = (lu < road_w) | (lv < road_w)
-    lu, lv = lu - road_w, lv - road_w
-    inner_u, inner_v = bu_len - road_w, bv_len - road_w
+    return _Grid(theta, u, v, bu, bv, lu - road_w, lv - road_w, road, road_w, bu_len - road_w, bv_len - road_w)
 
-    terrain = region.terrain_relief * fbm(rng, shape, 220 / gsd, octaves=3)
-    terrain -= terrain.min()
 
-    # lots: each block is cut into lots; one random draw per lot decides its building
+def _buildings(rng, region: RegionPreset, grid: _Grid) -> _Lots:
+    """Lots (one random draw per lot decides its building), footprints, heights and roofs."""
+    lu, lv = grid.lu, grid.lv
     lot_u = float(rng.uniform(region.lot[0], region.lot[1]))
     lot_v = float(rng.uniform(region.lot[2], region.lot[3]))
-    nu, nv = max(1.0, round(inner_u / lot_u)), max(1.0, round(inner_v / lot_v))
-    lot_u, lot_v = inner_u / nu, inner_v / nv
+    nu, nv = max(1.0, round(grid.inner_u / lot_u)), max(1.0, round(grid.inner_v / lot_v))
+    lot_u, lot_v = grid.inner_u / nu, grid.inner_v / nv
     iu, iv = np.floor(lu / lot_u), np.floor(lv / lot_v)
     pu, pv = lu - (iu + 0.5) * lot_u, lv - (iv + 0.5) * lot_v  # position relative to the lot centre
-    lot, n_lots = _lot_ids(bu, bv, iu, iv)
+    lot, n_lots = _lot_ids(grid.bu, grid.bv, iu, iv)
     occupied = rng.random(n_lots) < region.occupancy
     if region.frontage_only:
         frontage = (iv == 0) | (iv == nv - 1)
@@ -110,7 +160,7 @@ def make_scene(rng: np.random.Generator, region: RegionPreset, shape: tuple[int,
     off_v = (0.5 * lot_v - half_v) * rng.uniform(-0.6, 0.6, n_lots)
     du, dv = pu - off_u[lot], pv - off_v[lot]
     hu, hv = half_u[lot], half_v[lot]
-    inside = occupied_px & ~road & (np.abs(du) < hu) & (np.abs(dv) < hv) & (lu > 0) & (lv > 0)
+    inside = occupied_px & ~grid.road & (np.abs(du) < hu) & (np.abs(dv) < hv) & (lu > 0) & (lv > 0)
 
     heights = np.clip(rng.lognormal(np.log(region.height_median), region.height_sigma, n_lots), *region.height_range)
     roof_kind = np.where(rng.random(n_lots) < region.pitched, rng.integers(1, 3, n_lots), 0)  # 0 flat 1 gable 2 hip
@@ -130,38 +180,56 @@ def make_scene(rng: np.random.Generator, region: RegionPreset, shape: tuple[int,
     units = (np.mod(du + hu, grid_m) < 2.2) & (np.mod(dv + hv, grid_m * 1.3) < 3.0)
     units &= (hu - np.abs(du) > 2.5) & (hv - np.abs(dv) > 2.5) & (rng.random(n_lots) < 0.7)[lot]
     roof = roof + np.where(big_flat & units, rng.uniform(1.0, 2.5, n_lots)[lot], 0.0)
-    base_h = np.float32(np.median(terrain))
-    building_h = np.where(inside, heights[lot] + roof, 0.0).astype(np.float32)
+    height = np.where(inside, heights[lot] + roof, 0.0).astype(np.float32)
     building = np.where(inside, lot + 1, 0).astype(np.int32)
+    return _Lots(lot, n_lots, occupied_px, du, dv, hu, hv, inside, big_flat, units, height, building)
 
-    # materials
+
+def _materials(rng, region: RegionPreset, grid: _Grid, lots: _Lots) -> np.ndarray:
+    """Material index per pixel: roads, fields or yards and driveways, roofs, rooftop units."""
+    road, lot, inside = grid.road, lots.lot, lots.inside
     roof_mats = np.array([M[m] for m in region.roof_materials])
     ground_mats = np.array([M[m] for m in region.ground])
-    lot_roof = roof_mats[rng.integers(0, len(roof_mats), n_lots)]
-    lot_ground = ground_mats[rng.integers(0, len(ground_mats), n_lots)]
+    lot_roof = roof_mats[rng.integers(0, len(roof_mats), lots.n_lots)]
+    lot_ground = ground_mats[rng.integers(0, len(ground_mats), lots.n_lots)]
     material = np.where(road, M["asphalt"], lot_ground[lot]).astype(np.uint8)
     if region.fields:
-        field_id, n_fields = _lot_ids(np.floor(u / rng.uniform(60, 120)), np.floor(v / rng.uniform(80, 160)))
+        field_id, n_fields = _lot_ids(np.floor(grid.u / rng.uniform(60, 120)), np.floor(grid.v / rng.uniform(80, 160)))
         crop = np.array([M["field"], M["grass"], M["soil"], M["dry_grass"]])[rng.integers(0, 4, n_fields)]
-        material = np.where(road, M["soil"] if road_w < 8 else M["asphalt"], crop[field_id]).astype(np.uint8)
+        material = np.where(road, M["soil"] if grid.road_w < 8 else M["asphalt"], crop[field_id]).astype(np.uint8)
     else:  # driveways / paved yards between building and street
-        paved = (~road) & (np.abs(du) < 0.35 * hu) & (np.abs(dv) > hv) & (dv < 0) & occupied_px
+        paved = (~road) & (np.abs(lots.du) < 0.35 * lots.hu) & (np.abs(lots.dv) > lots.hv) & (lots.dv < 0) \
+            & lots.occupied_px
         material[paved & (lot_ground[lot] != M["asphalt"])] = M["concrete"]
     material[inside] = lot_roof[lot][inside]
-    material[inside & big_flat & units] = M["roof_gray"]
+    material[inside & lots.big_flat & lots.units] = M["roof_gray"]
+    return material
 
-    albedo = np.ones(shape, np.float32)
-    albedo *= (1 + 0.12 * rng.standard_normal(n_lots).astype(np.float32))[lot]  # per-lot/roof brightness
+
+def _object_albedo(rng, region: RegionPreset, grid: _Grid, lots: _Lots, material: np.ndarray):
+    """Brightness per lot/roof, crop rows, lane markings on wide roads; returns the albedo and the lane
+    centre lines (``None`` on narrow roads: the cars avoid them)."""
+    albedo = np.ones(material.shape, np.float32)
+    albedo *= (1 + 0.12 * rng.standard_normal(lots.n_lots).astype(np.float32))[lots.lot]
     if region.fields:
-        rows = 1 + 0.1 * np.sin(2 * np.pi * (u * 0.7 + v * 0.3) / rng.uniform(2.5, 5))
+        rows = 1 + 0.1 * np.sin(2 * np.pi * (grid.u * 0.7 + grid.v * 0.3) / rng.uniform(2.5, 5))
         albedo *= np.where(material == M["field"], rows, 1).astype(np.float32)
-    # lane markings on wide roads
-    if road_w >= 9:
-        centre = (np.abs(lu + road_w / 2) < 0.15) | (np.abs(lv + road_w / 2) < 0.15)
-        dashes = (np.mod(u + v, 9) < 4.5)
-        albedo = np.where(road & centre & dashes, 2.4, albedo)
+    centre = None
+    if grid.road_w >= 9:
+        road_w = grid.road_w
+        centre = (np.abs(grid.lu + road_w / 2) < 0.15) | (np.abs(grid.lv + road_w / 2) < 0.15)
+        dashes = (np.mod(grid.u + grid.v, 9) < 4.5)
+        albedo = np.where(grid.road & centre & dashes, 2.4, albedo)
+    return albedo, centre
 
-    # trees: seeds on unbuilt land, crowns as domes around the nearest seed
+
+def _trees(rng, region: RegionPreset, grid: _Grid, lots: _Lots, material: np.ndarray, albedo: np.ndarray,
+           gsd: float) -> np.ndarray:
+    """Tree seeds on unbuilt land, crowns as domes around the nearest seed; marks them in ``material``
+    and ``albedo`` (in place) and returns the surface height above the terrain (buildings and crowns)."""
+    shape = material.shape
+    H, W = shape
+    inside, road, building_h = lots.inside, grid.road, lots.height
     area_ha = H * W * gsd * gsd / 1e4
     n_trees = rng.poisson(region.trees_per_ha * area_ha)
     if region.tree_clusters and n_trees:
@@ -185,23 +253,28 @@ def make_scene(rng: np.random.Generator, region: RegionPreset, shape: tuple[int,
     surface = np.where(tree, np.maximum(crown, building_h), building_h)
     material[tree] = M["tree"]
     albedo[tree] *= (1 + 0.25 * smooth_noise(rng, shape, 1.0 / gsd))[tree]
+    return surface
 
-    # fine texture: every surface carries grain at a few scales so the pair is matchable
-    # (the finest grain is slightly smoothed: a real scene has no energy above the sensor's Nyquist)
+
+def _fine_texture(rng, inside: np.ndarray, albedo: np.ndarray, gsd: float) -> None:
+    """Grain at a few scales on every surface, so the pair is matchable (in place). The finest grain is
+    slightly smoothed: a real scene has no energy above the sensor's Nyquist."""
+    shape = albedo.shape
     grain = cv2.GaussianBlur(rng.standard_normal(shape, dtype=np.float32), (0, 0), 0.6)
     stain = np.where(inside, 0.04, 0.10).astype(np.float32)  # roofs are evenly coloured, ground is patchy
     albedo *= 1 + stain * fbm(rng, shape, 6 / gsd, octaves=3) + 0.12 * grain
     np.clip(albedo, 0.2, 4.0, out=albedo)
 
-    # cars: seeds along road lanes, drawn per view so that ?cars moves them between dates
-    lane = road & ~centre if road_w >= 9 else road
+
+def _cars(rng, grid: _Grid, lane_centre: np.ndarray | None, gsd: float) -> dict:
+    """Car seeds along the road lanes; drawn per view by :func:`car_layer`, so ``?cars`` moves them."""
+    W = grid.road.shape[1]
+    lane = grid.road & ~lane_centre if lane_centre is not None else grid.road
     lane_px = np.flatnonzero(lane.ravel())
     n_cars = min(len(lane_px), rng.poisson(0.0035 * len(lane_px) * gsd * gsd))
     car_idx = rng.choice(lane_px, n_cars, replace=False) if n_cars else np.zeros(0, int)
-    cars = {"rows": car_idx // W, "cols": car_idx % W, "colour": rng.choice([3.5, 0.4, 2.0, 1.2], n_cars),
-            "angle": theta + (np.pi / 2) * (rng.random(n_cars) < 0.5)}
-    dsm = (terrain + surface).astype(np.float32)
-    return Scene(dsm, terrain.astype(np.float32), material, albedo.astype(np.float32), building, theta, cars, gsd)
+    return {"rows": car_idx // W, "cols": car_idx % W, "colour": rng.choice([3.5, 0.4, 2.0, 1.2], n_cars),
+            "angle": grid.theta + (np.pi / 2) * (rng.random(n_cars) < 0.5)}
 
 
 def car_layer(scene: Scene, shift_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ import tifffile
 import torch
 
 import rsadapt
-from rsadapt.data._read import write_kitti_png, write_pfm
+from rsadapt.data.files import write_kitti_png, write_pfm
 from rsadapt.errors import RsadaptError
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..errors import RsadaptError
-from ._read import read_disparity_array, read_raster
+from .files import read_disparity_array, read_raster
 
 Sample = dict
 

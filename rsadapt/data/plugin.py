@@ -2,15 +2,15 @@
 from ..hookspecs import hookimpl
 
 BUILTIN_KINDS = {
-    "us3d": ("rsadapt.data.readers:open_us3d",
+    "us3d": ("rsadapt.data.openers:open_us3d",
              "US3D / DFC2019 track 2 tiles matched by name anywhere under PATH (nodata -999; ?bands=msi)"),
-    "whu": ("rsadapt.data.readers:open_whu", "WHU-Stereo (GaoFen-7): PATH[:train|val|test]"),
-    "list": ("rsadapt.data.readers:open_list", "text file of 'left right [disp]' lines relative to it"),
-    "folder": ("rsadapt.data.readers:open_folder", "left/, right/, optional disp/ paired by sorted name"),
-    "middlebury": ("rsadapt.data.readers_classic:open_middlebury",
+    "whu": ("rsadapt.data.openers:open_whu", "WHU-Stereo (GaoFen-7): PATH[:train|val|test]"),
+    "list": ("rsadapt.data.openers:open_list", "text file of 'left right [disp]' lines relative to it"),
+    "folder": ("rsadapt.data.openers:open_folder", "left/, right/, optional disp/ paired by sorted name"),
+    "middlebury": ("rsadapt.data.openers_classic:open_middlebury",
                    "Middlebury 2014 scenes (im0/im1/disp0.pfm) or *_LEFT/_RIGHT/_LEFT_GT files"),
-    "sceneflow": ("rsadapt.data.readers_classic:open_sceneflow", "SceneFlow frames_cleanpass + disparity PFM"),
-    "kitti": ("rsadapt.data.readers_classic:open_kitti", "KITTI 2012/2015 PNG disparities (d*256, 0 = none)"),
+    "sceneflow": ("rsadapt.data.openers_classic:open_sceneflow", "SceneFlow frames_cleanpass + disparity PFM"),
+    "kitti": ("rsadapt.data.openers_classic:open_kitti", "KITTI 2012/2015 PNG disparities (d*256, 0 = none)"),
     "synth": ("rsadapt.data.synth.dataset:open_synth",
               "procedural satellite stereo: REGION[+SENSOR]|mixed[:N][:seed] (see `rsadapt synth`)"),
     "realtex": ("rsadapt.data.realtex:open_realtex",

@@ -309,7 +309,7 @@ class RealTextureDataset(GeneratedDataset):
 
 
 def _load_sources(location: str, spec: str, *, only, exclude, bands, use_gt: bool) -> list[_Source]:
-    from .readers import open_us3d
+    from .openers import open_us3d
     from .spec import Options
 
     root = Path(location).expanduser()
@@ -333,7 +333,7 @@ def _load_sources(location: str, spec: str, *, only, exclude, bands, use_gt: boo
             disp = sample["disp"][0].numpy() if (use_gt and "disp" in sample) else None
             sources.append(_Source(rec.id, left, right, disp, int(sample["meta"]["bit_depth"])))
     else:
-        from ._read import read_raster
+        from .files import read_raster
         from .base import bit_depth_of
 
         files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES

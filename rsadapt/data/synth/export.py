@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ...utils import atomic_write_text
-from .._read import write_disparity_tiff, write_tiff
+from ..files import write_disparity_tiff, write_tiff
 from ..readers import METADATA_FILE
 from .generator import Realism, generate_pair
 from .presets import REGIONS

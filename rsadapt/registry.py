@@ -140,6 +140,23 @@ class ModelRegistry:
         self._entries[name] = entry
         return entry
 
+    def register_variants(self, factory: str | Callable, variants: dict, *, family: str = "",
+                          plugin: str = "<python>", **common) -> list[ArchEntry]:
+        """One factory, several named settings of it — each variant name written once:
+        ``variants = {"net": ("description", {}), "net_lite": ("description", {"width": 8}), ...}``.
+        A variant's settings become its entry's ``default_kwargs`` (the caller's options override them,
+        and a card records only those, so ``arch`` alone rebuilds the variant). ``family`` defaults to
+        the shortest name; ``common`` (capabilities, loss_weights…) applies to every variant."""
+        if not variants:
+            raise RegistryError(f"plugin {plugin}: register_variants needs at least one variant")
+        family = family or min(variants, key=len)
+        entries = []
+        for name, spec in variants.items():
+            description, settings = (spec, {}) if isinstance(spec, str) else spec
+            entries.append(self.register(name, factory, description=description, family=family,
+                                         default_kwargs=settings, plugin=plugin, **common))
+        return entries
+
     def get(self, name: str) -> ArchEntry:
         try:
             return self._entries[name]
@@ -202,3 +219,7 @@ class ScopedRegistry:
     def register(self, *args, **kwargs):
         kwargs["plugin"] = self._plugin
         return self._target.register(*args, **kwargs)
+
+    def register_variants(self, *args, **kwargs):
+        kwargs["plugin"] = self._plugin
+        return self._target.register_variants(*args, **kwargs)

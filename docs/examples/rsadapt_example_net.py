@@ -13,6 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from rsadapt import Capabilities, ScalePrediction, StereoOutput, hookimpl
+from rsadapt.nn import crop_to, pad_to_divisor
 
 
 class ExampleCorrNet(nn.Module):
@@ -29,9 +30,9 @@ class ExampleCorrNet(nn.Module):
         self.aggregate = nn.Conv2d(1, 1, (3, 3), padding=1)
 
     def forward(self, left, right):
+        # rsadapt has checked the pair (B×C×H×W, one shape, in_chans bands) before forward runs
         h, w = left.shape[-2:]
-        pad_h, pad_w = (-h) % 2, (-w) % 2
-        left, right = (F.pad(t, (0, pad_w, 0, pad_h), mode="replicate") for t in (left, right))
+        left, right = pad_to_divisor(left, right, 2)
         fl, fr = self.features(left), self.features(right)
         dmin, dmax = self.disp_range[0] // 2, -(-self.disp_range[1] // 2)
         candidates = torch.arange(dmin, dmax, device=left.device, dtype=left.dtype)
@@ -48,19 +49,18 @@ class ExampleCorrNet(nn.Module):
         prob = torch.softmax(cost, dim=1)
         disp_half = (prob * candidates.view(1, -1, 1, 1)).sum(1, keepdim=True) * 2.0
         disp = F.interpolate(disp_half, scale_factor=2, mode="bilinear", align_corners=False)
-        disp = disp[..., :h, :w]
-        return StereoOutput(disp, [ScalePrediction(disp_half[..., : (h + 1) // 2, : (w + 1) // 2], 2, "half"),
+        disp = crop_to(disp, h, w)
+        return StereoOutput(disp, [ScalePrediction(crop_to(disp_half, h, w, 2), 2, "half"),
                                    ScalePrediction(disp, 1, "final")])
 
 
-def example_corr(disp_range=(-32, 32), in_chans=3, **kwargs):
-    return ExampleCorrNet(disp_range, in_chans, **kwargs)
-
-
+# The glue: one hook. The class itself is the factory (a "module:Class" string would import it only when
+# a model is built); several variants would go through registry.register_variants (docs/plugins.md).
 @hookimpl
 def rsadapt_register_models(registry):
     registry.register(
-        "example_corr", example_corr,
-        capabilities=Capabilities(signed_range=True, divisor=2, range_divisor=2, default_range=(-32, 32)),
+        "example_corr", ExampleCorrNet,
+        capabilities=Capabilities(signed_range=True, divisor=2, range_divisor=2, default_range=(-32, 32),
+                                  first_conv="features.0.weight"),
         description="docs example: correlation + soft-argmin", loss_weights=(0.5, 1.0),
     )

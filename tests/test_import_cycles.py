@@ -162,14 +162,8 @@ def test_the_graph_holds_function_level_imports():
     assert "rsadapt" in graph["rsadapt_hmsmnet"]
 
 
-# rsadapt.predict (tiling, scene I/O, the numpy API) is being rebuilt as a package without back imports
-# (issue 14); until it has landed its modules are left out of the graph.
-def _predict_in_progress(name: str) -> bool:
-    return name == "rsadapt.predict" or name.startswith(("rsadapt.predict.", "rsadapt.predict_", "rsadapt.numpy_api"))
-
-
 def test_no_import_cycles():
-    graph = import_graph(exclude=_predict_in_progress)
+    graph = import_graph()
     found = cycles(graph)
     loops = [" → ".join(shortest_cycle(graph, c)) for c in found]
     assert not found, "import cycles: " + " | ".join(loops)

@@ -254,3 +254,30 @@ def test_window_out_of_bounds_names_the_file(tmp_path):
         for window in [(0, H + 1, 0, 5), (-1, 3, 0, 5), (0, 3, 5, 5), (0, 3, W - 1, W + 10)]:
             with pytest.raises(RsadaptError, match=rf"window rows .* outside .*w\.tif of size {H}x{W}"):
                 r.read_window(*window)
+
+
+def test_truncated_nitf_reads_its_header_and_refuses_its_pixels(tmp_path):
+    src = _gdal_geotiff(tmp_path / "src.tif", _image(3, "uint16"), nodata=0, rpc=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rasterio.shutil.copy(src, tmp_path / "full.ntf", driver="NITF")
+    data = (tmp_path / "full.ntf").read_bytes()
+    cut = tmp_path / "cut.ntf"
+    cut.write_bytes(data[: len(data) - H * W])
+    assert image_info(cut).height == H  # the header is whole
+    with pytest.raises(RsadaptError, match=r"cannot read image .*cut\.ntf: .*(read|Read)") as err:
+        read_image(cut)
+    assert "\n" not in str(err.value) and "previous exception" not in str(err.value)
+
+
+def test_tifffile_extratags_carry_rpc_and_metadata(tmp_path):
+    """Writers that stream with tifffile (``georef_extratags``) keep the RPC and GDAL_METADATA tags too."""
+    from rsadapt.io import georef_extratags
+
+    left = _gdal_geotiff(tmp_path / "left.tif", _image(1, "uint8"), nodata=0)
+    out = tmp_path / "d.tif"
+    tifffile.imwrite(out, np.zeros((H, W), np.float32), tile=(32, 32), photometric="minisblack",
+                     extratags=georef_extratags(read_georef(left), nodata=-999.0))
+    with rasterio.open(out) as ds:
+        assert _same_rpc(ds.rpcs, _rpc()) and ds.tags()["SENSOR"] == "WV03" and ds.nodata == -999.0
+        assert ds.crs.to_epsg() == 32617 and ds.transform == TRANSFORM

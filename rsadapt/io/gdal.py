@@ -37,7 +37,14 @@ _OPEN_LOCK = threading.Lock()
 
 
 def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
+    """One line saying why: rasterio's "See previous exception" is replaced by GDAL's own message."""
+    parts, seen = [], 0
+    while exc is not None and seen < 5:
+        text = " ".join(str(exc).split())
+        if text and "see previous exception" not in text.lower():
+            parts.append(text)
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return "; ".join(dict.fromkeys(parts)) or "unreadable"
 
 
 def rasterio_module():

@@ -79,7 +79,7 @@ def synthetic(args, enc) -> dict:
     t0, c0 = time.time(), time.process_time()
     models = {}
     for i, c in enumerate(cands):
-        final = train_candidate(cand_spec[c], synth_spec(*c, 2, 999999, args.size), work / f"{c[0]}+{c[1]}", args.steps, args.crop)
+        final = train_candidate(cand_spec[c], synth_spec(*c, 2, 999999, args.size), work / f"{c[0]}+{c[1]}_{args.steps}steps_{args.train_pairs}pairs_{args.size}px", args.steps, args.crop)
         models[c] = zoo.load_model(f"local-dir:{final}", pretrained=True).eval()
         print(f"  trained {i + 1}/{len(cands)} {c[0]}+{c[1]} ({time.time() - t0:.0f} s wall, "
               f"{time.process_time() - c0:.0f} s CPU so far)", flush=True)
@@ -216,13 +216,13 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="2 regions x 2 sensors, 20 steps (a smoke run)")
     parser.add_argument("--work", default=str(ROOT / "runs" / "bench_recommend"))
     parser.add_argument("--regions", default="us-suburban,cn-dense,rural")
-    parser.add_argument("--sensors", default="wv3,gf7,geoeye")
-    parser.add_argument("--steps", type=int, default=160)
+    parser.add_argument("--sensors", default="wv3,gf7")
+    parser.add_argument("--steps", type=int, default=120)
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--crop", type=int, default=96)
-    parser.add_argument("--train-pairs", type=int, default=32)
-    parser.add_argument("--target-pairs", type=int, default=8)
-    parser.add_argument("--profile-pairs", type=int, default=16)
+    parser.add_argument("--train-pairs", type=int, default=24)
+    parser.add_argument("--target-pairs", type=int, default=6)
+    parser.add_argument("--profile-pairs", type=int, default=12)
     parser.add_argument("--real-crop", type=int, default=512)
     parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--skip-synthetic", action="store_true")
@@ -237,7 +237,8 @@ def main() -> None:
     cv2.setNumThreads(1)
     enc = build_encoder("auto")
     print(f"bench_recommend: {torch.get_num_threads()} thread(s); encoder {enc.name if enc else 'none'}", flush=True)
-    result = {"encoder": enc.name if enc else None, "command": " ".join(sys.argv)}
+    part = "real" if args.skip_synthetic else ("synthetic" if args.skip_real else "all")
+    result = {"encoder": enc.name if enc else None, f"command_{part}": " ".join(sys.argv)}
     if not args.skip_synthetic:
         result["synthetic"] = synthetic(args, enc)
     if not args.skip_real:
@@ -245,8 +246,12 @@ def main() -> None:
     if not args.quick:
         from rsadapt.evaluate import json_ready
 
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(json_ready(result), indent=1) + "\n")
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        # the two parts may run as separate processes (--skip-real / --skip-synthetic): keep the other's
+        previous = json.loads(out.read_text()) if out.is_file() else {}
+        previous.update(json_ready(result))
+        out.write_text(json.dumps(previous, indent=1) + "\n")
         print(f"wrote {args.out}")
 
 

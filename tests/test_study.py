@@ -24,8 +24,16 @@ def _config():
                           {"name": "B", "spec": "synth:cn-dense:1:9?size=64"}]}
 
 
-def _parse_markdown(text: str) -> list[list[str]]:
-    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("|---")]
+def _parse_markdown(text: str, table: int = 0) -> list[list[str]]:
+    """Body rows of the ``table``-th Markdown table (0: the main one, 1: predicted vs actual)."""
+    blocks, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            current.append(line)
+        elif current:
+            blocks.append(current)
+            current = []
+    rows = [line for line in blocks[table] if not line.startswith("|---")]
     return [[c.strip() for c in line.strip("|").split("|")] for line in rows[1:]]
 
 
@@ -97,6 +105,9 @@ def test_domains_come_from_dataset_meta_city_and_sensor():
     (lambda d: d.update(test_sets=[]), "test_sets"),
     (lambda d: d.update(eval={"d1": "d2"}), "'d2'"),
     (lambda d: d["models"].append({"model": "x.y", "train": {}}), "exactly one"),
+    (lambda d: d.update(predict="yes"), "predict must be"),
+    (lambda d: d.update(predict={"max_pairs": 0}), "predict.max_pairs"),
+    (lambda d: d.update(predict={"distanse": True}), "'distanse'"),
 ])
 def test_config_errors_are_one_line_naming_the_key(mutate, needle, tmp_path, capsys):
     data = _config()
@@ -137,6 +148,9 @@ def test_tiny_end_to_end_study_trains_evaluates_and_reuses_runs(tmp_path, capsys
     assert cells[(sup["name"], "B", "epe")]["value"] == pytest.approx(
         again["datasets"]["synth:cn-dense+wv3:1:7?size=128"]["epe"], rel=1e-5)
     assert "*" in (out / "study.md").read_text() and (out / "study_scatter.png").is_file()
+    # predicted vs actual: every row has the model's CE on each test set (computed, not injected)
+    assert len(summary["predicted"]) == 4 and all(math.isfinite(r["ce"]) and r["ce"] >= 0 for r in summary["predicted"])
+    assert all(r["distance"] is not None for r in summary["predicted"])
 
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run must be reused, not retrained")
@@ -159,3 +173,39 @@ def test_zoo_model_rows_take_their_training_domain_from_the_card(tmp_path):
     marks = study_domains(cfg)
     names = [t.name for t in cfg.test_sets]
     assert marks[("zoo-row", names[0])] is True and marks[("zoo-row", names[1])] is False
+
+
+def test_predicted_columns_rank_the_in_domain_training_set_first_and_agree_with_injected_epe(tmp_path):
+    sets = {"sub": "synth:us-suburban+wv3:4:0?size=96", "dense": "synth:cn-dense+wv3:4:0?size=96",
+            "rur": "synth:rural+wv3:4:0?size=96"}
+    models = [{"model": f"m-{k}.x", "name": f"m-{k}", "train_set": spec, "manner": "supervised"}
+              for k, spec in sets.items()]
+    cfg = parse_study({"models": models, "test_sets": [{"name": "T", "spec": "synth:cn-dense+wv3:4:77?size=96"}],
+                       "predict": {"max_pairs": 4}})
+    # injected numbers: EPE best for the in-domain model; CE ordered as EPE except one swap
+    epe = {"m-dense": 1.0, "m-sub": 3.0, "m-rur": 2.0}
+    ce = {"m-dense": 0.5, "m-sub": 1.0, "m-rur": 1.5}
+    results = {(n, "T"): {"epe": epe[n], "d1": 0.1, "ce": ce[n]} for n in epe}
+    summary = run_study(cfg, tmp_path, results=results, in_domain={})
+    rows = {r["model"]: r for r in summary["predicted"]}
+    assert rows["m-dense"]["distance_rank"] == 1 and rows["m-dense"]["epe_rank"] == 1
+    assert rows["m-dense"]["distance"] < min(rows["m-sub"]["distance"], rows["m-rur"]["distance"])
+    assert [rows[n]["ce_rank"] for n in ("m-dense", "m-sub", "m-rur")] == [1, 2, 3]
+    agreement = summary["agreement"]["T"]
+    assert agreement["ce"]["spearman"] == pytest.approx(0.5) and agreement["ce"]["pairwise_agreement"] == pytest.approx(2 / 3)
+    from rsadapt.recommend import spearman
+
+    names = list(epe)
+    assert agreement["distance"]["spearman"] == pytest.approx(
+        spearman([rows[n]["distance"] for n in names], [epe[n] for n in names]))
+    table = _parse_markdown((tmp_path / "study.md").read_text(), table=1)
+    assert [r[0] for r in table] == ["m-sub", "m-dense", "m-rur"]
+    dense = table[1]
+    assert dense[1].endswith("(1)") and dense[2] == "0.500 (1)" and dense[3] == "1"
+    with open(tmp_path / "study.csv", newline="") as fh:
+        csv_rows = {r["model"]: r for r in csv.DictReader(fh)}
+    assert float(csv_rows["m-rur"]["T ce"]) == 1.5 and csv_rows["m-rur"]["T epe_rank"] == "2"
+    # switched off: no second table, no columns
+    cfg_off = parse_study({"models": models, "test_sets": ["synth:cn-dense+wv3:4:77?size=96"], "predict": False})
+    run_study(cfg_off, tmp_path / "off", results={}, in_domain={})
+    assert "Predicted vs actual" not in (tmp_path / "off" / "study.md").read_text()

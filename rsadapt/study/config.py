@@ -12,7 +12,8 @@ test sets; validated up front so a typo fails in a second, not after an hour of 
   "test_sets": ["synth:…", {"name": "JAX", "spec": "us3d:…"}],
   "train_overrides": ["max_steps=2"],
   "domains": {"us3d:…": {"city": "JAX", "sensor": "WV3"}},
-  "eval": {"max_samples": 4, "d1": "d1"}
+  "eval": {"max_samples": 4, "d1": "d1"},
+  "predict": {"distance": true, "ce": true, "max_pairs": 4}
 }
 ```
 """
@@ -25,8 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import RsadaptError
+from .predicted import PredictConfig, parse_predict
 
-TOP_KEYS = ("models", "test_sets", "train_overrides", "domains", "eval", "title")
+TOP_KEYS = ("models", "test_sets", "train_overrides", "domains", "eval", "title", "predict")
 MODEL_KEYS = ("name", "model", "train", "grid", "train_set", "manner", "arch")
 GRID_KEYS = ("arch", "train_set", "manner")
 EVAL_KEYS = ("max_samples", "d1")
@@ -61,6 +63,7 @@ class StudyConfig:
     max_samples: int | None = None
     d1_key: str = "d1"
     title: str = "Generalization study"
+    predict: PredictConfig = field(default_factory=PredictConfig)
 
 
 def _unknown(d: dict, allowed, where: str) -> None:
@@ -186,7 +189,9 @@ def parse_study(data: Any, where: str = "study") -> StudyConfig:
     max_samples = ev.get("max_samples")
     if max_samples is not None and (not isinstance(max_samples, int) or max_samples < 1):
         raise RsadaptError(f"{where}: eval.max_samples must be a positive integer, got {max_samples!r}")
-    return StudyConfig(models, tests, overrides, domains, max_samples, d1_key, str(data.get("title", "Generalization study")))
+    predict = parse_predict(data.get("predict"), where)
+    return StudyConfig(models, tests, overrides, domains, max_samples, d1_key, str(data.get("title", "Generalization study")),
+                       predict)
 
 
 def load_study(path) -> StudyConfig:

@@ -2,7 +2,8 @@
 set (results cached per model and test set), write the tables and the scatter plot.
 
 Layout of ``OUT``: ``runs/<config_hash>/`` (one training run each, ``final/`` is the model),
-``evals/<model key>/<test>.json``, ``study.md``, ``study.csv``, ``study_scatter.png``, ``study.json``.
+``evals/<model key>/<test>.json`` (and ``<test>.ce.json``: the CE of the predicted-vs-actual columns),
+``study.md``, ``study.csv``, ``study_scatter.png``, ``study.json``.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from typing import Any, Callable
 
 from ..errors import RsadaptError
 from .config import StudyConfig, StudyModel, load_study, parse_study
+from .predicted import distances, markdown_predicted, model_ce, predicted_table
 from .tables import Row, build_table, csv_table, markdown_table, scatter_plot, scatter_points
 
 
@@ -79,6 +81,7 @@ def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *
                 out[t.name] = cached["result"]
                 continue
         todo.append(t)
+    model = None
     if todo:
         model = resolve_model(model_spec)
         result = evaluate(model, [t.spec for t in todo], max_samples=cfg.max_samples, progress=not quiet)
@@ -88,6 +91,12 @@ def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *
             cache.parent.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps({"spec": t.spec, "max_samples": cfg.max_samples, "result": entry}, indent=1))
             out[t.name] = entry
+    if cfg.predict.ce:
+        for t in cfg.test_sets:
+            cache = evals_dir / key / f"{_safe(t.name)}.ce.json"
+            if model is None and not cache.is_file():
+                model = resolve_model(model_spec)
+            out[t.name] = {**out[t.name], "ce": model_ce(model, t.spec, cache, cfg.predict.max_pairs)}
     return out
 
 
@@ -98,8 +107,17 @@ def write_outputs(cfg: StudyConfig, results: dict[tuple[str, str], dict], in_dom
     tests = [t.name for t in cfg.test_sets]
     table = build_table(rows, tests, results, in_domain, cfg.d1_key)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "study.md").write_text(markdown_table(rows, tests, table, title=cfg.title, d1_key=cfg.d1_key))
-    (out_dir / "study.csv").write_text(csv_table(rows, tests, table))
+    markdown = markdown_table(rows, tests, table, title=cfg.title, d1_key=cfg.d1_key)
+    csv_text = csv_table(rows, tests, table)
+    predicted, agreement = [], {}
+    if cfg.predict.enabled:
+        dist = distances(cfg, cfg.predict) if cfg.predict.distance else {}
+        ce = {k: v["ce"] for k, v in results.items() if cfg.predict.ce and v.get("ce") is not None}
+        predicted, agreement = predicted_table(cfg, results, dist, ce)
+        markdown += "\n" + markdown_predicted(cfg, predicted, agreement)
+        csv_text = _csv_with_predicted(csv_text, cfg, predicted)
+    (out_dir / "study.md").write_text(markdown)
+    (out_dir / "study.csv").write_text(csv_text)
     points = scatter_points(rows, tests, table)
     plot = scatter_plot(points, out_dir / "study_scatter.png", title=cfg.title)
     summary = {"title": cfg.title, "tests": {t.name: t.spec for t in cfg.test_sets},
@@ -107,12 +125,30 @@ def write_outputs(cfg: StudyConfig, results: dict[tuple[str, str], dict], in_dom
                            "model": m.model} for m in cfg.models],
                "cells": [{"model": r, "test": t, "metric": k, "value": c.value, "in_domain": c.in_domain,
                           "rank": c.rank} for (r, t, k), c in table.items()],
-               "scatter": points, "files": {"markdown": str(out_dir / "study.md"), "csv": str(out_dir / "study.csv"),
+               "scatter": points, "predicted": predicted, "agreement": agreement, "files": {"markdown": str(out_dir / "study.md"), "csv": str(out_dir / "study.csv"),
                                             "scatter": str(plot) if plot else None}}
     from ..evaluate import json_ready
 
     (out_dir / "study.json").write_text(json.dumps(json_ready(summary), indent=1) + "\n")
     return summary
+
+
+def _csv_with_predicted(text: str, cfg: StudyConfig, predicted: list[dict]) -> str:
+    """The table's CSV with, per test set, distance / CE / their ranks / the EPE rank appended to each row."""
+    import csv
+    import io
+
+    by = {(r["model"], r["test"]): r for r in predicted}
+    keys = ("distance", "ce", "distance_rank", "ce_rank", "epe_rank")
+    rows = list(csv.reader(io.StringIO(text)))
+    rows[0] += [f"{t.name} {k}" for t in cfg.test_sets for k in keys]
+    for row, m in zip(rows[1:], cfg.models):
+        for t in cfg.test_sets:
+            r = by[(m.name, t.name)]
+            row += ["" if r[k] is None else (repr(float(r[k])) if k in ("distance", "ce") else str(r[k])) for k in keys]
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    return buf.getvalue()
 
 
 def run_study(config, out_dir, *, results: dict[tuple[str, str], dict] | None = None,

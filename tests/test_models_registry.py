@@ -14,6 +14,7 @@ original) lists their names in ``model.nondifferentiable_parameters``.
 """
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
 from pathlib import Path
@@ -188,10 +189,24 @@ def test_every_declared_entry_point_is_loaded():
 SMALL = (37, 75)  # not a multiple of any divisor: every network pads and crops back
 
 
-def _build(name: str, in_chans: int = 3, seed: int = 0, **kwargs):
-    torch.manual_seed(seed)
-    caps = rsadapt.model_entry(name).capabilities
-    return rsadapt.create_model(name, disp_range=range_for(caps), in_chans=in_chans, **kwargs).eval()
+_BUILT: dict = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _free_built_networks():
+    yield
+    _BUILT.clear()
+
+
+def _build(name: str, in_chans: int = 3, seed: int = 0):
+    """One network per (variant, bands, seed), built once for the tests below (the faithful CFNet takes a
+    second to initialise); a test that changes one works on a copy."""
+    key = (name, in_chans, seed)
+    if key not in _BUILT:
+        torch.manual_seed(seed)
+        caps = rsadapt.model_entry(name).capabilities
+        _BUILT[key] = rsadapt.create_model(name, disp_range=range_for(caps), in_chans=in_chans)
+    return _BUILT[key].eval()
 
 
 @pytest.mark.parametrize("name", VARIANTS)
@@ -224,12 +239,12 @@ def test_bad_inputs_are_one_line_errors(name):
 
 @pytest.mark.parametrize("name", VARIANTS)
 def test_one_band_model_loads_three_band_weights(name):
-    rgb = _build(name, in_chans=3, seed=1)
+    rgb = copy.deepcopy(_build(name, in_chans=3))
     for m in rgb.modules():  # non-trivial BN statistics, so the comparison means something
         if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
             m.running_mean.uniform_(-0.1, 0.1)
             m.running_var.uniform_(0.5, 1.5)
-    gray = _build(name, in_chans=1, seed=2)
+    gray = copy.deepcopy(_build(name, in_chans=1, seed=2))
     gray.load_state_dict(rgb.state_dict(), strict=True)
     source = rgb.state_dict()
     for conv in input_convs(gray):
@@ -262,7 +277,7 @@ def test_odd_sizes_come_back_at_the_input_size(name):
     for p in out.multiscale:
         assert p.disparity.shape[-2:] == (math.ceil(h / p.scale), math.ceil(w / p.scale)), p.name
     if name.endswith("_tiny"):  # train mode: every output the losses use, cropped to ceil(size / scale)
-        model.train()
+        model = copy.deepcopy(model).train()
         out = model(torch.randn(2, 3, h, w), torch.randn(2, 3, h, w))
         assert out.disparity.shape == (2, 1, h, w)
         for p in out.multiscale:

@@ -66,8 +66,18 @@ def build_backbone(name: str, in_chans: int, width: int, pretrained: bool) -> tu
     wanted = tuple(i for i, r in enumerate(reductions) if r <= 16)  # deeper stages are never used
     net = timm.create_model(name, features_only=True, pretrained=pretrained, in_chans=in_chans,
                             out_indices=wanted) if (pretrained or len(wanted) < len(reductions)) else probe
+    _drop_blocks_after_the_last_feature(net)
     info = list(zip(net.feature_info.channels(), net.feature_info.reduction()))
     return net, info, True
+
+
+def _drop_blocks_after_the_last_feature(net: nn.Module) -> None:
+    """timm's EfficientNet / MobileNetV3 feature classes run every block whatever ``out_indices`` asks for:
+    the 1/32 blocks would cost time and leave parameters without gradients (which DDP refuses). They record
+    the block count after which each kept level is taken (``_stage_out_idx`` keys); cut the rest."""
+    blocks, taken = getattr(net, "blocks", None), getattr(net, "_stage_out_idx", None)
+    if isinstance(blocks, nn.Sequential) and isinstance(taken, dict) and taken and max(taken) < len(blocks):
+        net.blocks = blocks[:max(taken)]
 
 
 class GwcTimm(nn.Module):
@@ -85,6 +95,8 @@ class GwcTimm(nn.Module):
         # The default depends on whether timm imports here: rsadapt.create_model records the resolved
         # name in arch_kwargs (hence in the card), so the card rebuilds this very network elsewhere.
         self.resolved_arch_kwargs = {} if backbone else {"backbone": self.backbone_name}
+        if pretrained_backbone:  # the card's weights file holds the trained backbone: a rebuild never downloads
+            self.resolved_arch_kwargs["pretrained_backbone"] = False
         self.backbone, info, self.timm_backbone = build_backbone(self.backbone_name, in_chans, backbone_width,
                                                                  pretrained_backbone)
         try:

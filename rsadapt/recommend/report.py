@@ -95,7 +95,7 @@ def write_plot(rec, path) -> Path | None:
         ax.set_yticks(range(len(names)))
         ax.set_yticklabels([n if len(n) <= 48 else n[:45] + "…" for n in names], fontsize=6)
         ax.set_xlabel("domain distance to the target (closest at the top)")
-        ax.legend(fontsize=6, loc="lower right")
+        ax.legend(fontsize=6, loc="upper right")
     ax.set_title(f"rsadapt recommend: {rec.target}"[:90], fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

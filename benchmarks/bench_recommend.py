@@ -78,6 +78,14 @@ def synthetic(args, enc) -> dict:
     target_spec = {c: synth_spec(*c, args.target_pairs, 777000, args.size) for c in cands}
     t0, c0 = time.time(), time.process_time()
     models = {}
+    if args.train_shard:  # "I/K": train only every K-th candidate from the I-th (parallel workers), then stop
+        i0, k = (int(v) for v in args.train_shard.split("/"))
+        for c in cands[i0::k]:
+            train_candidate(cand_spec[c], synth_spec(*c, 2, 999999, args.size),
+                            work / f"{c[0]}+{c[1]}_{args.steps}steps_{args.train_pairs}pairs_{args.size}px", args.steps,
+                            args.crop)
+            print(f"  trained {c[0]}+{c[1]} (shard {args.train_shard}, {time.process_time() - c0:.0f} s CPU)", flush=True)
+        return {}
     for i, c in enumerate(cands):
         final = train_candidate(cand_spec[c], synth_spec(*c, 2, 999999, args.size), work / f"{c[0]}+{c[1]}_{args.steps}steps_{args.train_pairs}pairs_{args.size}px", args.steps, args.crop)
         models[c] = zoo.load_model(f"local-dir:{final}", pretrained=True).eval()
@@ -225,6 +233,8 @@ def main() -> None:
     parser.add_argument("--profile-pairs", type=int, default=12)
     parser.add_argument("--real-crop", type=int, default=512)
     parser.add_argument("--skip-real", action="store_true")
+    parser.add_argument("--train-shard", metavar="I/K", help="only train candidates I, I+K, ... and stop (run K "
+                        "such workers in parallel, then the benchmark itself reuses their runs)")
     parser.add_argument("--skip-synthetic", action="store_true")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_recommend.json"))
     args = parser.parse_args()
@@ -243,7 +253,7 @@ def main() -> None:
         result["synthetic"] = synthetic(args, enc)
     if not args.skip_real:
         result["real"] = real(args)
-    if not args.quick:
+    if not args.quick and not args.train_shard:
         from rsadapt.evaluate import json_ready
 
         out = Path(args.out)

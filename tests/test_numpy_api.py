@@ -137,3 +137,16 @@ def test_the_readme_loads_zoo_models_with_pretrained_true():
 
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert 'pretrained=True)' in text and "rsadapt.predict(" in text
+
+
+def test_image_paths_are_read_with_their_nodata(model, tmp_path):
+    from rsadapt.io import write_tiff
+
+    left, right = _pair()
+    left[:4, :6] = 7  # marked nodata by the file's GDAL_NODATA tag below
+    write_tiff(tmp_path / "L.tif", left, nodata=7)
+    write_tiff(tmp_path / "R.tif", right)
+    from_files = rsadapt.predict(model, tmp_path / "L.tif", str(tmp_path / "R.tif"))
+    from_arrays = rsadapt.predict(model, left, right, nodata=7)
+    np.testing.assert_allclose(from_files, from_arrays, atol=1e-6, equal_nan=True)
+    assert np.isnan(from_files[:4, :6]).all() and np.isfinite(from_files[4:]).all()

@@ -15,13 +15,14 @@ bit    name              set where
                          (the true disparity is probably outside ``--disp-range``)
 4      LR_INCONSISTENT   |d_l(x) − d_r(x − d_l(x))| > ``threshold`` px, and some right pixel does map onto x
                          (a mismatch: the pixel is visible in the right view but the two views disagree)
-8      OCCLUDED          the left-right check fails and no right pixel maps onto x (x + d_r of no right
-                         pixel falls within a pixel of x), or the match x − d_l falls outside the right
+8      OCCLUDED          the left-right check fails and no right pixel maps onto x (x_r + d_r(x_r) of no right
+                         pixel falls less than a pixel from x), or the match x − d_l falls outside the right
                          image: the pixel is not seen in the right view
 =====  ================  ==============================================================================
 
-Confidence is a float32 in [0, 1]: ``1 / (1 + e)`` with ``e`` the left-right error in px (0 where the check
-fails for lack of a match, OCCLUDED or NODATA), multiplied by the network's own confidence where it has
+Confidence is a float32 in [0, 1]: ``1 / (1 + e)`` with ``e`` the left-right error in px (so at most
+1 / (1 + threshold) on LR_INCONSISTENT pixels; 0 on OCCLUDED ones and where the match is nodata; NaN where
+the left pixel is), multiplied by the network's own confidence where it has
 one (:func:`rsadapt.predict.tiling.network_confidence`).
 """
 from __future__ import annotations
@@ -52,16 +53,17 @@ def _sample_rows(values: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 
 def seen_from_right(d_right: np.ndarray, right_valid: np.ndarray) -> np.ndarray:
-    """H×W bool over the left image: True where some right pixel lands (x_r + d_r(x_r) within a pixel)."""
+    """H×W bool over the left image: True where some right pixel lands (x_r + d_r(x_r) less than a pixel away)."""
     h, w = d_right.shape
     target = np.arange(w, dtype=np.float64)[None] + d_right.astype(np.float64)
     ok = right_valid & np.isfinite(target)
     seen = np.zeros((h, w + 2), bool)
     rows = np.broadcast_to(np.arange(h)[:, None], (h, w))[ok]
-    base = np.floor(target[ok]).astype(np.int64)
-    for offset in (0, 1):  # the two left columns around the landing point
-        col = base + offset
-        inside = (col >= 0) & (col < w)
+    landing = target[ok]
+    base = np.floor(landing).astype(np.int64)
+    # the left columns less than a pixel from the landing point: floor, and floor + 1 unless it lands exactly
+    for col, use in ((base, np.ones(base.shape, bool)), (base + 1, landing > base)):
+        inside = use & (col >= 0) & (col < w)
         seen[rows[inside], col[inside]] = True
     return seen[:, :w]
 
@@ -100,7 +102,7 @@ def lr_products(d_left: np.ndarray, d_right: np.ndarray, left_valid: np.ndarray,
     validity[failed & ~occluded] |= LR_INCONSISTENT
     validity[occluded] |= OCCLUDED
 
-    confidence = np.where(checked, 1.0 / (1.0 + np.where(checked, error, 0.0)), 0.0).astype(np.float32)
+    confidence = np.where(checked & ~occluded, 1.0 / (1.0 + np.where(checked, error, 0.0)), 0.0).astype(np.float32)
     if network_confidence is not None:
         confidence *= np.clip(np.nan_to_num(network_confidence, nan=0.0), 0.0, 1.0).astype(np.float32)
     confidence[~left_valid] = np.nan

@@ -57,7 +57,12 @@ def train_candidate(spec: str, val_spec: str, run_dir: Path, steps: int, crop: i
               "manner": "supervised", "optim": {"preset": "custom", "lr": 1e-3, "schedule": "constant"},
               "epochs": 1, "steps_per_epoch": steps, "max_steps": steps, "seed": 0, "device": "cpu",
               "early_stop": {"criterion": "none"}, "log": {"quiet": True, "curves": False}}
-    result = run_training(config, run_dir, quiet=True, resume=run_dir.is_dir() and any(run_dir.iterdir()))
+    resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+    if run_dir.is_dir() and not resume:  # interrupted before its first checkpoint: start it again
+        import shutil
+
+        shutil.rmtree(run_dir)
+    result = run_training(config, run_dir, quiet=True, resume=resume)
     return Path(result.final_dir) if result.final_dir else final
 
 

@@ -125,7 +125,7 @@ def _summary_table(infos: list[dict]) -> list[str]:
         if card is None:
             lines.append(f"| `{info['tag']}` | – | – | – | – | – | {info['error']} | – |")
             continue
-        results = "; ".join(f"{_label(label)}: {_fmt(m.get('epe'), 'px')} / {_fmt(m.get('d1'), '%')}"
+        results = "; ".join(f"{_label(label)}: {_fmt(m.get('epe'), 'px')} / {_fmt(m.get('d1', m.get('d1_abs3')), '%')}"
                             for label, m in info["rows"] if "epe" in m) or "–"
         status = "ok" if info.get("verified") else "**refused**"
         lines.append(f"| `{info['tag']}` | `{card.arch}` | {info['params']} | [{card.disp_range[0]}, "

@@ -58,10 +58,18 @@ def test_power_spectrum_of_a_blurred_image_loses_its_high_frequencies():
     assert np.ptp(sharp[2:]) < 0.5  # white noise: flat (the lowest bands hold a handful of samples at 128 px)
 
 
-def test_radiometry_reads_full_scale_fractions_and_bands():
-    image = np.full((32, 32, 3), 1023.5, np.float32)  # half of 11-bit full scale, grey
-    r = radiometry(image, 11)
-    assert r[:5] == pytest.approx([0.5] * 5, abs=1e-3) and r[5] == pytest.approx(0.0) and r[6] == 3
+def test_radiometry_is_the_distribution_shape_not_the_sensor_gain():
+    ramp = np.linspace(0.0, 1.0, 64 * 64, dtype=np.float64).reshape(64, 64)
+    grey = np.repeat(ramp[..., None], 3, axis=2) * 200 + 10
+    r = radiometry(grey, 8)
+    # uniform gray levels: the 5 % quantile sits (0.05 - 0.5) / sqrt(1/12) standard deviations below the mean
+    assert r[0] == pytest.approx((0.05 - 0.5) * np.sqrt(12), abs=1e-2) and r[2] == pytest.approx(0.0, abs=1e-2)
+    assert r[5] == pytest.approx(200 / np.sqrt(12) / 110, rel=1e-2) and r[6] == pytest.approx(0.0) and r[7] == 3
+    # another gain (an 11-bit sensor seeing the same scene) changes nothing; colour raises the spread
+    assert radiometry(grey * 8, 11) == pytest.approx(r)
+    colour = grey.copy()
+    colour[..., 0] *= 1.5
+    assert radiometry(colour, 8)[6] > 0.1
 
 
 def test_sgbm_disparity_range_finds_a_known_shift_in_both_signs():

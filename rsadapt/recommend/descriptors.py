@@ -2,8 +2,8 @@
 
 Groups (each a fixed-length vector per crop, so two datasets of any size and band count compare):
 
-- ``radiometry``: quantiles of the gray level as a fraction of the bit depth's full scale, the band
-  spread (how coloured the scene is) and the number of bands;
+- ``radiometry``: band statistics as a per-image normalised network sees them: the z-scored quantiles
+  of the gray level, the contrast, the band spread and the number of bands;
 - ``gradient``: quantiles of the log gradient magnitude of the z-scored gray image and the structure
   tensor's coherence (how rectilinear the scene is);
 - ``spectrum``: the radially averaged log power spectrum of the z-scored gray image in log-spaced
@@ -44,11 +44,17 @@ def _zscore(gray: np.ndarray) -> np.ndarray:
 
 
 def radiometry(image_hwc: np.ndarray, bit_depth: int) -> np.ndarray:
-    gray = gray_fraction(image_hwc, bit_depth)
-    arr = np.asarray(image_hwc, np.float32)
+    """Band statistics as the networks see them: rsadapt's models normalise each image (z-score), so the
+    absolute level and gain of a sensor are removed; what remains is the shape of the gray-level
+    distribution (its z-scored quantiles), the contrast (std / mean), the band spread relative to the
+    mean (how coloured the scene is) and the band count."""
+    arr = np.nan_to_num(np.asarray(image_hwc, np.float64))
     arr = arr[..., None] if arr.ndim == 2 else arr
-    spread = float(np.nan_to_num(arr).std(axis=2).mean()) / float(2 ** int(bit_depth) - 1)
-    return np.array([*np.quantile(gray, QUANTILES), spread, float(arr.shape[2])], np.float64)
+    gray = arr.mean(axis=2)
+    mean, std = float(gray.mean()), float(gray.std())
+    z = (np.quantile(gray, QUANTILES) - mean) / std if std > 1e-12 else np.zeros(len(QUANTILES))
+    scale = mean if mean > 1e-12 else 1.0
+    return np.array([*z, std / scale, float(arr.std(axis=2).mean()) / scale, float(arr.shape[2])], np.float64)
 
 
 def gradient(gray: np.ndarray) -> np.ndarray:

@@ -164,7 +164,7 @@ def test_a_matching_prediction_beats_a_constant_and_a_noisy_one(pair):
     assert s["truth"]["ce"] < 1.0 and s["noise"]["ce"] > 5 * s["truth"]["ce"]
     # ...but any constant is exactly consistent: CE alone cannot flag it, the census residual does
     assert s["const"]["ce"] == pytest.approx(0.0, abs=1e-6)
-    assert s["truth"]["census"] < s["const"]["census"] - 0.05
+    assert s["truth"]["census"] < s["const"]["census"] - 0.1
     assert s["truth"]["census"] < s["noise"]["census"]
     assert s["bound"]["bounds"] == 1.0 and s["truth"]["bounds"] < 0.05
     combined = combine(s)
@@ -172,10 +172,17 @@ def test_a_matching_prediction_beats_a_constant_and_a_noisy_one(pair):
     assert combined["const"] > combined["truth"] and combined["bound"] == max(combined.values())
 
 
-def test_combine_does_not_stretch_negligible_differences():
-    scores = {"a": {"ce": 1.0, "census": 0.20, "bounds": 0.0000}, "b": {"ce": 1.0, "census": 0.20, "bounds": 0.0001}}
+def test_combine_ranks_by_ce_with_census_and_bounds_as_guards():
+    scores = {"a": {"ce": 1.0, "census": 0.20, "bounds": 0.0000}, "b": {"ce": 1.1, "census": 0.20, "bounds": 0.0001}}
     c = combine(scores)
-    assert c["a"] == 0.0 and c["b"] < 0.01
+    assert c["a"] == 0.0 and c["b"] == pytest.approx(0.1 / 0.5)  # CE spread under the 0.5 px floor
+    # a census residual within 0.05 of the best does not count; beyond it, one unit per 0.02
+    scores["c"] = {"ce": 0.5, "census": 0.24, "bounds": 0.0}
+    scores["d"] = {"ce": 0.5, "census": 0.30, "bounds": 0.0}
+    c = combine(scores)
+    assert min(c, key=c.get) == "c" and c["d"] == pytest.approx(c["c"] + (0.30 - 0.20 - 0.05) / 0.02)
+    scores["e"] = {"ce": 0.5, "census": 0.20, "bounds": 0.10}  # 10 % of the pixels at the range ends
+    assert combine(scores)["e"] == pytest.approx((0.10 - 0.02) / 0.02)
 
 
 def test_zoo_scoring_ranks_models_and_rejects_another_band_count(tmp_path):

@@ -24,8 +24,9 @@ def table(rec) -> str:
                          f"{_f(r['combined'], '.3f'):>8} {_f(r.get('distance', math.nan), '.3f'):>14}")
             if r.get("error"):
                 lines.append(f"      ! {r['error']}")
-        lines.append("lower is better everywhere; combined: CE, census and bounds put on one scale over these "
-                     "models (0 = best on all three); train-set dist: domain distance of the card's training set")
+        lines.append("lower is better everywhere; combined: CE relative to these models, raised where the census "
+                     "residual or the share at the range bounds flags a failure CE cannot see (0 = most "
+                     "consistent, no flag); train-set dist: domain distance of the card's training set")
     else:
         groups = [g for g in GROUPS if any(g in r["groups"] for r in rec.rows)]
         width = max([9] + [len(r["name"]) for r in rec.rows])

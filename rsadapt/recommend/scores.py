@@ -9,9 +9,13 @@
 - ``bounds``: the share of predicted pixels within ``margin`` px of the model's range ends: a range too
   narrow for the target saturates there.
 
-:func:`combine` puts them on one scale over the models compared: each score minus the best one, divided
-by the larger of its spread and a floor (:data:`SCORE_FLOORS`, so that differences too small to matter
-are not stretched to the full scale), averaged with :data:`SCORE_WEIGHTS`. Lower is better.
+:func:`combine` ranks by CE (the criterion that tracks EPE) with the other two as guards against what CE
+cannot see: the CE minus the best one over the models compared, divided by the larger of its spread and
+:data:`CE_FLOOR` (differences too small to matter are not stretched to the full scale), plus one unit per
+:data:`CENSUS_STEP` of census residual beyond :data:`CENSUS_TOLERANCE` above the best model's (a warp that
+explains the left image clearly worse: a constant or a smeared prediction), plus one unit per
+:data:`BOUNDS_STEP` of predictions at the range ends beyond :data:`BOUNDS_TOLERANCE`. Lower is better;
+0 is the most consistent model with no guard raised.
 """
 from __future__ import annotations
 
@@ -23,8 +27,11 @@ import torch
 from ..errors import RsadaptError
 
 SCORE_KEYS = ("ce", "census", "bounds")
-SCORE_WEIGHTS = {"ce": 1.0, "census": 1.0, "bounds": 1.0}
-SCORE_FLOORS = {"ce": 0.5, "census": 0.02, "bounds": 0.02}
+CE_FLOOR = 0.5            # px
+CENSUS_TOLERANCE = 0.05   # share of census bits (0.05 ≈ 2.4 of 48)
+CENSUS_STEP = 0.02
+BOUNDS_TOLERANCE = 0.02   # share of pixels
+BOUNDS_STEP = 0.02
 
 
 def center_crop(t: torch.Tensor, size: int | None) -> torch.Tensor:
@@ -84,18 +91,26 @@ def model_scores(model, dataset, *, max_pairs: int = 8, crop: int | None = 512, 
     return {k: float(np.mean([r[k] for r in rows])) for k in SCORE_KEYS} | {"n_pairs": n}
 
 
-def combine(scores: dict[str, dict[str, float]], weights: dict[str, float] | None = None) -> dict[str, float]:
-    """``{name: combined score}`` (0 = best on every score) from ``{name: {ce, census, bounds}}``."""
-    weights = {**SCORE_WEIGHTS, **(weights or {})}
-    out = {name: 0.0 for name in scores}
-    total = sum(weights[k] for k in SCORE_KEYS)
-    for key in SCORE_KEYS:
-        values = {n: s[key] for n, s in scores.items() if math.isfinite(s.get(key, math.nan))}
-        if not values:
-            continue
-        best, spread = min(values.values()), max(values.values()) - min(values.values())
-        scale = max(spread, SCORE_FLOORS[key])
-        for name in scores:
-            v = values.get(name)
-            out[name] += weights[key] * ((v - best) / scale if v is not None else 1.0) / total
+def combine(scores: dict[str, dict[str, float]]) -> dict[str, float]:
+    """``{name: combined score}`` (0 = best) from ``{name: {ce, census, bounds}}``; a model missing a score
+    gets the worst value of it."""
+    finite = {k: [s[k] for s in scores.values() if math.isfinite(s.get(k, math.nan))] for k in SCORE_KEYS}
+    out = {}
+    for name, s in scores.items():
+        ce = s.get("ce", math.nan)
+        ce_vals = finite["ce"]
+        if ce_vals:
+            best, spread = min(ce_vals), max(ce_vals) - min(ce_vals)
+            ce = ce if math.isfinite(ce) else max(ce_vals)
+            total = (ce - best) / max(spread, CE_FLOOR)
+        else:
+            total = 0.0
+        census = s.get("census", math.nan)
+        if finite["census"]:
+            census = census if math.isfinite(census) else 1.0
+            total += max(0.0, census - min(finite["census"]) - CENSUS_TOLERANCE) / CENSUS_STEP
+        bounds = s.get("bounds", math.nan)
+        bounds = bounds if math.isfinite(bounds) else 1.0
+        total += max(0.0, bounds - BOUNDS_TOLERANCE) / BOUNDS_STEP
+        out[name] = total
     return out

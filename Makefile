@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: setup demo test fuzz bench clean
+.PHONY: setup demo test test-timm fuzz bench clean
 
 $(BIN)/rsadapt: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,23 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -q
 
+# gwc_timm on real timm backbones, in a second venv: PyPI's torchvision matches only the CUDA builds of
+# torch (they run on a CPU), so timm cannot share .venv's CPU torch. RSADAPT_REQUIRE_TIMM makes a timm
+# that fails to import an error, not a skip; RSADAPT_OTHER_PYTHON (.venv, no timm) checks cards both ways.
+TIMM_VENV := .venv-timm
+TIMM_TORCH_VERSION ?= 2.14.1
+TIMM_TORCHVISION_VERSION ?= 0.29.1
+
+$(TIMM_VENV)/bin/rsadapt: pyproject.toml
+	test -x $(TIMM_VENV)/bin/python || $(PYTHON) -m venv $(TIMM_VENV)
+	$(TIMM_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(TIMM_VENV)/bin/python -m pip install --quiet "torch==$(TIMM_TORCH_VERSION)" "torchvision==$(TIMM_TORCHVISION_VERSION)"
+	$(TIMM_VENV)/bin/python -m pip install --quiet -e ".[dev,timm]"
+	touch $(TIMM_VENV)/bin/rsadapt
+
+test-timm: setup $(TIMM_VENV)/bin/rsadapt
+	RSADAPT_REQUIRE_TIMM=1 RSADAPT_OTHER_PYTHON="$(abspath $(BIN)/python)" $(TIMM_VENV)/bin/python -m pytest -q tests/test_gwc_timm.py
+
 # The fuzz tests of the readers and parsers with many random examples (CI runs 30 fixed ones per target).
 FUZZ_EXAMPLES ?= 2000
 fuzz: setup
@@ -31,4 +48,4 @@ bench: setup
 	$(BIN)/python benchmarks/bench_models.py
 
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache
+	rm -rf $(VENV) $(TIMM_VENV) demo-out .pytest_cache

@@ -77,7 +77,8 @@ def _child(args) -> None:
     import rsadapt
     from rsadapt.predict import predict_scene
 
-    torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", "1"))))
+    torch.set_num_threads(args.threads or max(1, int(os.environ.get("OMP_NUM_THREADS", "1"))))
+    args.prefetch = int(args.prefetch)
     if args.arch == "pipeline":
         model = _pipeline_model().eval().to(args.device)
     elif "." in args.arch or args.arch.startswith("local-dir:"):  # a zoo model with its weights
@@ -85,6 +86,9 @@ def _child(args) -> None:
     else:
         net = rsadapt.create_model(args.arch, disp_range=(-16, 16), in_chans=3)
         model = rsadapt.adapt(net, disp_range=(-16, 16), normalization="image").eval().to(args.device)
+    from rsadapt.predict import tiling
+
+    tiling.PREFETCH_TILES = args.prefetch
     summary = predict_scene(model, args.left, args.right, args.out, tile=args.tile, overlap=args.overlap,
                             device=args.device, progress=False)
     summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -99,6 +103,10 @@ def main() -> None:
     p.add_argument("--arch", default="hmsmnet_tiny",
                    help="zoo tag (with its weights), registered architecture (untrained), or 'pipeline' (one conv: I/O + tiling cost only)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--prefetch", default="2", help="comma list of tiles read ahead of the network (0: none, the "
+                   "reads wait for the network), each measured on the same scene")
+    p.add_argument("--threads", type=int, default=None, help="torch threads of the prediction (default: "
+                   "OMP_NUM_THREADS, else 1)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--left")
     p.add_argument("--right")
@@ -113,18 +121,26 @@ def main() -> None:
             start = time.perf_counter()
             left, right = write_scene(folder, size)
             written = time.perf_counter() - start
-            cmd = [sys.executable, __file__, "--child", "--left", str(left), "--right", str(right),
-                   "--out", str(folder / f"disp_{size}.tif"), "--tile", str(args.tile), "--overlap",
-                   str(args.overlap), "--arch", args.arch, "--device", args.device]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                sys.exit(proc.stderr)
-            r = json.loads(proc.stdout.strip().splitlines()[-1])
-            scene_mb = size * size * 3 / 2**20
-            disp_mb = size * size * 4 / 2**20
-            print(f"{size}x{size} ({args.arch}, tile {r['tile']} overlap {r['overlap']}, {r['tiles']} tiles, "
-                  f"{args.device}): {r['mpx_per_s']:.3f} Mpx/s, {r['seconds']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB "
-                  f"(scene {scene_mb:.0f} MB per view, full disparity {disp_mb:.0f} MB; scene written in {written:.1f} s)")
+            for prefetch in args.prefetch.split(","):
+                cmd = [sys.executable, __file__, "--child", "--left", str(left), "--right", str(right),
+                       "--out", str(folder / f"disp_{size}.tif"), "--tile", str(args.tile), "--overlap",
+                       str(args.overlap), "--arch", args.arch, "--device", args.device, "--prefetch", prefetch]
+                if args.threads:
+                    cmd += ["--threads", str(args.threads)]
+                start_cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                end_cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
+                if proc.returncode != 0:
+                    sys.exit(proc.stderr)
+                r = json.loads(proc.stdout.strip().splitlines()[-1])
+                cpu = (end_cpu.ru_utime + end_cpu.ru_stime) - (start_cpu.ru_utime + start_cpu.ru_stime)
+                scene_mb = size * size * 3 / 2**20
+                disp_mb = size * size * 4 / 2**20
+                print(f"{size}x{size} ({args.arch}, tile {r['tile']} overlap {r['overlap']}, {r['tiles']} tiles, "
+                      f"{args.device}, {args.threads or os.environ.get('OMP_NUM_THREADS', '1')} thread(s), prefetch "
+                      f"{prefetch}): {r['mpx_per_s']:.3f} Mpx/s, {r['seconds']:.1f} s, child CPU {cpu:.1f} s "
+                      f"(whole process), peak RSS {r['peak_rss_mb']:.0f} MB (scene {scene_mb:.0f} MB per view, "
+                      f"full disparity {disp_mb:.0f} MB; scene written in {written:.1f} s)", flush=True)
             for f in folder.glob(f"*_{size}.tif"):
                 f.unlink()
 

@@ -3,7 +3,7 @@ one large scene, beside the ideal line, and the peak resident memory of each pro
 
     python benchmarks/bench_scale.py [--procs 1,2] [--scene 8192] [--batch 4x2048] [--tile 1024]
                                      [--overlap 128] [--model hmsmnet_tiny | ZOO_TAG | MODEL_DIR]
-                                     [--cores N] [--device cpu]
+                                     [--cores N | --threads T] [--device cpu]
 
 Every configuration gets the same cores: each of N processes runs ``cores // N`` torch threads
 (``OMP_NUM_THREADS``), so the ideal line is N × (one process's Mpx/s) only when one process cannot use all
@@ -40,8 +40,9 @@ def _model_dir(spec: str, folder: Path) -> str:
     return str(folder / "model")
 
 
-def _run(procs: int, cores: int, argv: list[str], out_dir: Path) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(max(1, cores // procs)))
+def _run(procs: int, cores: int, argv: list[str], out_dir: Path, threads: int | None = None) -> dict:
+    threads = threads or max(1, cores // procs)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     env.pop("WORLD_SIZE", None)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}",
            "-m", "rsadapt", "predict", *argv, "--out-dir", str(out_dir), "--quiet"]
@@ -58,7 +59,7 @@ def _run(procs: int, cores: int, argv: list[str], out_dir: Path) -> dict:
     for r in rows:
         if r.get("peak_rss_mb") is not None:
             peaks[r["rank"]] = max(peaks.get(r["rank"], 0.0), float(r["peak_rss_mb"]))
-    return {"procs": procs, "threads": max(1, cores // procs), "mpx": summary["mpx"], "run_s": summary["seconds"],
+    return {"procs": procs, "threads": threads, "mpx": summary["mpx"], "run_s": summary["seconds"],
             "wall_s": wall, "mpx_per_s": summary["mpx_per_s"], "peak_rss_mb": [peaks[k] for k in sorted(peaks)]}
 
 
@@ -71,6 +72,8 @@ def main() -> None:
     p.add_argument("--overlap", type=int, default=128)
     p.add_argument("--model", default="hmsmnet_tiny")
     p.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores shared by the processes")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process, whatever the count (default: cores // N)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="also print every measurement as a JSON line")
     args = p.parse_args()
@@ -101,7 +104,7 @@ def main() -> None:
         for name, argv in workloads:
             base = None
             for n in procs:
-                r = _run(n, args.cores, [*common, *argv], folder / f"out-{name.split()[0]}-{n}")
+                r = _run(n, args.cores, [*common, *argv], folder / f"out-{name.split()[0]}-{n}", args.threads)
                 base = base if base is not None else r["mpx_per_s"] / n  # per process, from the first count
                 ideal = base * n
                 print(f"{name:<18}{n:>6}{r['threads']:>8}{r['mpx']:>8.1f}{r['run_s']:>8.1f}{r['wall_s']:>8.1f}"

@@ -419,8 +419,9 @@ def _predict_bands(tiler: TiledPredictor, job: SceneJob, bands, mine: list[int],
         def on_row_done(j: int) -> None:
             for i in mine:
                 if last[i] == j:
-                    _finish_band(i, buffers(i), left, right, bands[i], spec, o, parts, job, ledger, token, config,
-                                 time.perf_counter() - clock[0])
+                    with tiler.read_lock:  # the next tiles are being read in another thread
+                        _finish_band(i, buffers(i), left, right, bands[i], spec, o, parts, job, ledger, token,
+                                     config, time.perf_counter() - clock[0])
                     clock[0] = time.perf_counter()
                     sums.pop(i, None)
 

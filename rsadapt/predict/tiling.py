@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import math
 import sys
+import threading
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -32,6 +33,7 @@ from .geometry import (DEFAULT_OVERLAP, DEFAULT_TILE, RAMPS, blend_weights, chec
                        tile_starts)
 
 OUTPUT_NODATA = -999.0
+PREFETCH_TILES = 2  # tiles read ahead of the network (0: read each tile when its turn comes)
 
 Accumulate = Callable[[str, int, int, int, int, np.ndarray, np.ndarray], None]
 
@@ -222,6 +224,10 @@ class TiledPredictor:
         self.device = torch.device(device) if device is not None else next(
             (p.device for p in model.parameters()), torch.device("cpu"))
         self.progress = progress
+        # read and prepare the next tiles in a thread while the network runs on this one (decoding and
+        # numpy release the GIL): the reads no longer leave the cores torch uses idle
+        self.prefetch = PREFETCH_TILES
+        self.read_lock = threading.Lock()  # one reader of the rasters at a time (callbacks read rows too)
 
     def tile_rows(self, height: int) -> list[tuple[int, int]]:
         """``(y0, y1)`` of every row of tiles."""
@@ -278,13 +284,22 @@ class TiledPredictor:
         by_row: dict[int, list[tuple[int, int, int, int]]] = {}
         for win in windows:
             by_row.setdefault(tile_rows.index(win[:2]), []).append(win)
+        order = [(index, win) for index in picked for win in by_row[index]]
+        def prepare(win):
+            with self.read_lock:
+                return self._prepare(left, right, win, left_nodata, norm)
+
+        tiles = _prefetched(order, prepare, self.prefetch)
         with bypass, tqdm(total=len(windows), desc="tiles", unit="tile", disable=disable) as bar:
-            for index in picked:
-                for y0, y1, x0, x1 in by_row[index]:
-                    self._tile(left, right, (y0, y1, x0, x1), (h, w), accumulate, want_right, want_confidence,
-                               left_nodata, norm)
-                    bar.update(1)
-                if on_row_done is not None:
+            for position, ((index, (y0, y1, x0, x1)), pair) in enumerate(zip(order, tiles)):
+                if pair is not None:  # None: a tile of nodata, whose pixels are nodata in the output anyway
+                    views = self._infer(*pair, want_right, want_confidence)
+                    wts = blend_weights(y1 - y0, x1 - x0, self.overlap, top=y0 > 0, bottom=y1 < h, left=x0 > 0,
+                                        right=x1 < w, ramp=self.ramp)
+                    for view, value in views.items():
+                        accumulate(view, y0, y1, x0, x1, value * wts, wts)
+                bar.update(1)
+                if on_row_done is not None and (position + 1 == len(order) or order[position + 1][0] != index):
                     on_row_done(index)
 
     def scene_norm(self, left, right) -> _SceneNorm | None:
@@ -293,21 +308,19 @@ class TiledPredictor:
             return None
         return _SceneNorm(scene_band_stats(left), scene_band_stats(right))
 
-    def _tile(self, left, right, window, size, accumulate, want_right, want_confidence, left_nodata, norm) -> None:
-        (y0, y1, x0, x1), (h, w) = window, size
+    @staticmethod
+    def _prepare(left, right, window, left_nodata, norm) -> tuple[np.ndarray, np.ndarray] | None:
+        """The network's input of one window (read, NaN / Inf zeroed, z-scored), or None for a nodata tile."""
+        y0, y1, x0, x1 = window
         lw = finite_or_zero(np.asarray(left.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1)
                             .astype(np.float32))
         if not data_mask(lw, left_nodata).any():
-            return  # a tile of nodata: its pixels are nodata in the output anyway
+            return None
         rw = finite_or_zero(np.asarray(right.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1)
                             .astype(np.float32))
         if norm is not None:
             lw, rw = _zscore(lw, norm.left), _zscore(rw, norm.right)
-        views = self._infer(lw, rw, want_right, want_confidence)
-        wts = blend_weights(y1 - y0, x1 - x0, self.overlap, top=y0 > 0, bottom=y1 < h, left=x0 > 0,
-                            right=x1 < w, ramp=self.ramp)
-        for view, value in views.items():
-            accumulate(view, y0, y1, x0, x1, value * wts, wts)
+        return lw, rw
 
     def predict_arrays(self, left: np.ndarray, right: np.ndarray, *, want_right: bool = False,
                        nodata: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -343,6 +356,23 @@ class TiledPredictor:
                 d[(wsum <= 0) | ~has_data] = np.nan
                 out[view] = d
         return out
+
+
+def _prefetched(items: list, prepare: Callable, depth: int):
+    """``prepare(item[1])`` of each item, in order, computed up to ``depth`` items ahead in a thread (0: inline)."""
+    if depth <= 0 or len(items) < 2:
+        for _, item in items:
+            yield prepare(item)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rsadapt-tiles") as pool:
+        pending = [pool.submit(prepare, item) for _, item in items[:depth]]
+        for k in range(len(items)):
+            result = pending.pop(0).result()
+            if k + depth < len(items):
+                pending.append(pool.submit(prepare, items[k + depth][1]))
+            yield result
 
 
 def _stderr_is_tty() -> bool:

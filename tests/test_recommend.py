@@ -189,6 +189,7 @@ def test_zoo_scoring_ranks_models_and_rejects_another_band_count(tmp_path):
     import rsadapt
     from rsadapt.recommend import recommend_models
 
+    torch.manual_seed(0)
     model = rsadapt.adapt(rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16)), disp_range=(-16, 16),
                           normalization="image")
     rsadapt.save_pretrained(model, tmp_path / "m", training=rsadapt.card.Training(data=[SAME], manner="supervised"))
@@ -196,7 +197,9 @@ def test_zoo_scoring_ranks_models_and_rejects_another_band_count(tmp_path):
     rec = recommend_models(TARGET, [tag], max_pairs=1, crop=64, distance=True, encoder="none")
     row = rec.rows[0]
     assert row["rank"] == 1 and np.isfinite([row["ce"], row["census"], row["bounds"]]).all()
-    assert row["combined"] == 0.0 and row["train_set"] == SAME and np.isfinite(row["distance"])
+    # one model: nothing to compare its CE or census with; only its own share at the range ends can count
+    assert row["combined"] == pytest.approx(max(0.0, row["bounds"] - 0.02) / 0.02)
+    assert row["train_set"] == SAME and np.isfinite(row["distance"])
     pan = recommend_models("synth:cn-dense+gf7:1:0?size=64", [tag], max_pairs=1, crop=64, distance=False)
     assert "reads 3" in pan.rows[0]["error"] and np.isnan(pan.rows[0]["ce"])
 

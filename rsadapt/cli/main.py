@@ -13,7 +13,7 @@ from ..errors import RsadaptError
 # ``register(subparsers)`` adding its parser with ``set_defaults(func=run)``; ``run(args) -> int``.
 VERB_MODULES = [
     "demo", "plugins", "models", "datasets", "inspect", "synth", "metrics", "stats", "convert",
-    "train", "adapt", "eval", "predict", "study", "recommend", "zoo",
+    "train", "adapt", "eval", "predict", "export", "study", "recommend", "zoo",
 ]
 
 

@@ -1,0 +1,322 @@
+"""Deployment export: a model as one ONNX graph from raw band values to disparity in pixels.
+
+The graph is :class:`ExportGraph`: ``(left, right)`` float32 B×C×H×W raw DN (as ``rsadapt predict`` reads
+them) → ``disparity`` float32 B×1×H×W (left view, signed, full-resolution pixels) and ``valid`` bool
+B×1×H×W (the left pixel holds data: some band non-zero, all bands finite, not all bands the card's
+nodata). Inside: non-finite pixels are zeroed as the tiler does, then the card's normalisation, the
+signed-range strategy and the network — exactly :class:`rsadapt.adapter.SatelliteModel`'s forward on
+one whole image (no tiling: a caller tiles big scenes itself).
+
+Export goes through ``torch.export`` and PyTorch's ONNX exporter (``dynamo=True``; the TorchScript-based
+one cannot take ``unfold`` with unknown sizes, which every cost volume here uses). Where the plain path
+cannot go, this module steps in without touching the networks:
+
+- ``aten.cummax`` / ``aten.cummin`` (PASMNet's fill of invalid pixels) have no ONNX kernel: they are
+  decomposed into a log-depth scan of ``max``/``where`` (:func:`cumulative_extreme`), same values and
+  the same indices (ties → the later index) as torch;
+- oneDNN (mkldnn) is switched off while tracing, as its convolution has no fake-tensor kernel (CFNet).
+
+Dynamic height and width are asked for where a network's Python code keeps sizes symbolic; a network
+that branches on a size (e.g. ``min(k, width)`` in a Python loop) is exported at the fixed ``--size``
+and onnxruntime then refuses any other size with an "invalid dimensions" error.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import RsadaptError
+
+FORMATS = ("onnx", "torchscript")
+OPSET = 18
+INPUT_NAMES = ("left", "right")
+OUTPUT_NAMES = ("disparity", "valid")
+# The longest row a dynamic graph's cumulative scans cover (2**16 columns at the scale they run on).
+MAX_SCAN_STEPS = 16
+
+
+class ExportGraph(nn.Module):
+    """Raw left/right B×C×H×W → (disparity B×1×H×W float32, valid B×1×H×W bool)."""
+
+    def __init__(self, model: nn.Module, nodata: float | None = None) -> None:
+        super().__init__()
+        self.model = model
+        self.nodata = float(nodata) if nodata is not None and math.isfinite(float(nodata)) and float(nodata) != 0 \
+            else None
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        left, right = zero_nonfinite(left.float()), zero_nonfinite(right.float())
+        disparity = self.model(left, right).disparity
+        valid = (left != 0).any(dim=1, keepdim=True)
+        if self.nodata is not None:
+            valid = valid & ~(left == self.nodata).all(dim=1, keepdim=True)
+        return disparity, valid
+
+
+def zero_nonfinite(image: torch.Tensor) -> torch.Tensor:
+    """Every pixel with a NaN / Inf band set to 0 in all bands (it is nodata; see rsadapt.predict)."""
+    bad = ~torch.isfinite(image).all(dim=1, keepdim=True)
+    return torch.where(bad, torch.zeros_like(image), image)
+
+
+# --- cummax / cummin without an ONNX kernel --------------------------------------------------------------
+def cumulative_extreme(x: torch.Tensor, dim: int, largest: bool, steps: int | None = None):
+    """(values, indices) of ``torch.cummax`` (``largest``) or ``torch.cummin`` along ``dim``, as a
+    Hillis–Steele scan: after step k each position holds the extreme of the 2**k positions ending at it.
+    Combining an earlier segment with a later one keeps the later on ties, as torch does. ``steps``
+    defaults to ⌈log2 n⌉ for a known length, else :data:`MAX_SCAN_STEPS`."""
+    x = x.movedim(dim, -1)
+    n = x.shape[-1]
+    if steps is None:
+        steps = max(math.ceil(math.log2(n)), 0) if isinstance(n, int) and n > 0 else MAX_SCAN_STEPS
+    values = x
+    position = torch.arange(n, device=x.device)
+    indices = position.expand_as(x)
+    for k in range(steps):
+        shift = 2 ** k
+        earlier_v = torch.nn.functional.pad(values, (shift, 0))[..., :n]
+        earlier_i = torch.nn.functional.pad(indices, (shift, 0))[..., :n]
+        better = values >= earlier_v if largest else values <= earlier_v
+        keep = better | (position < shift)  # nothing 2**k positions earlier: keep what is there
+        values = torch.where(keep, values, earlier_v)
+        indices = torch.where(keep, indices, earlier_i)
+    return values.movedim(-1, dim), indices.movedim(-1, dim)
+
+
+def _onnx_cumulative(x, dim: int, largest: bool):
+    """ONNX translation of ``aten.cummax`` / ``aten.cummin``: :func:`cumulative_extreme`'s scan in ONNX
+    ops (Pad, Slice, Where), along the last axis."""
+    from onnxscript import opset18 as op
+
+    rank = len(x.shape) if x.shape is not None else None
+    if rank is None or dim not in (-1, rank - 1):
+        raise RsadaptError(f"export: cummax/cummin along axis {dim} of a rank-{rank} tensor is not supported "
+                           f"(only the last axis)")
+    length = x.shape[-1]
+    steps = max(math.ceil(math.log2(length)), 0) if isinstance(length, int) and length > 0 else MAX_SCAN_STEPS
+    n = op.Shape(x, start=-1)
+    position = op.Range(op.Constant(value_int=0), op.Squeeze(n), op.Constant(value_int=1))
+    indices = op.Expand(position, op.Shape(x))
+    values = x
+    zero, last = op.Constant(value_ints=[0]), op.Constant(value_ints=[-1])
+    for k in range(steps):
+        shift = 2 ** k
+        pads = op.Constant(value_ints=[0] * (rank - 1) + [shift] + [0] * rank)
+        earlier_v = op.Slice(op.Pad(values, pads), zero, n, last)
+        earlier_i = op.Slice(op.Pad(indices, pads), zero, n, last)
+        better = op.GreaterOrEqual(values, earlier_v) if largest else op.LessOrEqual(values, earlier_v)
+        keep = op.Or(better, op.Less(position, op.Constant(value_int=shift)))
+        values = op.Where(keep, values, earlier_v)
+        indices = op.Where(keep, indices, earlier_i)
+    return values, indices
+
+
+def _onnx_cummax(x, dim: int):
+    return _onnx_cumulative(x, dim, largest=True)
+
+
+def _onnx_cummin(x, dim: int):
+    return _onnx_cumulative(x, dim, largest=False)
+
+
+TRANSLATIONS = {torch.ops.aten.cummax.default: _onnx_cummax, torch.ops.aten.cummin.default: _onnx_cummin}
+
+
+@contextlib.contextmanager
+def _tracing_backend():
+    """oneDNN off while tracing: its convolution has no fake-tensor (meta) kernel (CFNet's 3-D convs)."""
+    with torch.backends.mkldnn.flags(enabled=False):
+        yield
+
+
+# --- export ---------------------------------------------------------------------------------------------
+def example_inputs(model, height: int, width: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """A textured raw pair in the model's band count and value scale (DN of its bit depth, else 8 bit),
+    the right view shifted by a few pixels inside the model's range."""
+    card = model.card
+    bands = int(card.in_chans)
+    top = float(2 ** int(card.bit_depth) - 1) if card.bit_depth else 255.0
+    gen = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(1, bands, max(height // 4, 2), max(width // 4, 2), generator=gen)
+    left = torch.nn.functional.interpolate(coarse, size=(height, width), mode="bilinear", align_corners=False)
+    left = (0.7 * left + 0.3 * torch.rand(1, bands, height, width, generator=gen)) * top
+    dmin, dmax = (int(v) for v in model.disp_range)
+    shift = max(min(3, dmax - 1), dmin)
+    right = torch.roll(left, -shift, dims=-1)
+    return left.contiguous(), right.contiguous()
+
+
+def _to_onnx(graph: ExportGraph, inputs, dynamic: bool):
+    shapes = None
+    if dynamic:
+        height, width = torch.export.Dim("height", min=8), torch.export.Dim("width", min=8)
+        shapes = ({2: height, 3: width}, {2: height, 3: width})
+    with _tracing_backend(), torch.no_grad():
+        return torch.onnx.export(graph, inputs, dynamo=True, input_names=list(INPUT_NAMES),
+                                 output_names=list(OUTPUT_NAMES), opset_version=OPSET, dynamic_shapes=shapes,
+                                 custom_translation_table=TRANSLATIONS, external_data=False, optimize=True,
+                                 verbose=False, report=False)
+
+
+# Families whose Python code pins the input size (found with `rsadapt export --dynamic`; docs/cli.md):
+# the automatic mode exports them at the fixed size straight away instead of spending a failed trace.
+FIXED_SIZE = {
+    "cfnet": "the cascade's per-pixel candidate ranges and the pyramid pooling sizes are computed in Python "
+             "from the feature size",
+    "hmsmnet": "the cost volume zeroes the out-of-image columns in a Python loop bounded by min(k, width)",
+    "pasmnet": "the attention band and the closing are built in Python from the feature width",
+    "gwc_timm": "the correlation volume's unfold and the padding to 16 are specialised to the traced width",
+}
+
+
+def _family(model) -> str:
+    from .plugins import get_host
+
+    arch = model.arch
+    try:
+        return get_host().models.get(arch).family or arch
+    except Exception:  # noqa: BLE001 - an unregistered network: its own name
+        return arch
+
+
+def export_onnx(model, out: str | Path, *, height: int, width: int, dynamic: bool | None = None,
+                nodata: float | None = None) -> dict:
+    """Write ``out`` (one .onnx file, weights inside) for an adapted ``model``; return what was done.
+
+    ``dynamic``: ``None`` asks for dynamic height/width unless the network's family is known to pin the
+    size (:data:`FIXED_SIZE`), falling back to the fixed size when the trace pins it; ``True`` fails
+    instead of falling back; ``False`` exports the fixed size."""
+    import warnings
+
+    try:
+        import onnx  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ModuleNotFoundError as exc:
+        raise RsadaptError(f"export --format onnx needs the {exc.name!r} package (pip install onnx onnxscript "
+                           f"onnxruntime, or `pip install 'rsadapt[dev]'`)") from None
+    model = model.eval()
+    graph = ExportGraph(model, nodata=model.card.nodata if nodata is None else nodata).eval()
+    inputs = example_inputs(model, height, width)
+    # One eager run first: a network that caches tensors on first use (PASMNet's closing disk) must cache
+    # real ones, not the fake tensors of tracing (they would become constants of the graph).
+    with torch.inference_mode():
+        graph(*inputs)
+    start = time.perf_counter()
+    reason = FIXED_SIZE.get(_family(model)) if dynamic is None else None
+    note = f"fixed size: {reason}" if reason else ""
+    want_dynamic = dynamic is True or (dynamic is None and not reason)
+    program = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if want_dynamic:
+            try:
+                program = _to_onnx(graph, inputs, dynamic=True)
+            except Exception as exc:  # noqa: BLE001 - torch.export raises many types for a pinned size
+                if dynamic:
+                    raise RsadaptError(f"{model.arch}: cannot export with dynamic height/width "
+                                       f"({FIXED_SIZE.get(_family(model), _first_line(exc))}); "
+                                       f"use --static") from None
+                note = f"fixed size: the trace pins the size ({_first_line(exc)[:160]})"
+        is_dynamic = program is not None
+        if program is None:
+            try:
+                program = _to_onnx(graph, inputs, dynamic=False)
+            except Exception as exc:  # noqa: BLE001
+                raise RsadaptError(f"{model.arch}: cannot be exported to ONNX: {_first_line(exc)}") from None
+    out = Path(out)
+    program.save(str(out), external_data=False)
+    _write_metadata(out, model, height, width, is_dynamic)
+    return {"out": str(out), "format": "onnx", "arch": model.arch, "tag": model.card.tag,
+            "dynamic": is_dynamic, "size": [height, width], "opset": OPSET,
+            "export_s": round(time.perf_counter() - start, 1), **({"note": note} if note else {})}
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return f"{type(exc).__name__}: {lines[0] if lines else ''}"
+
+
+def _write_metadata(path: Path, model, height: int, width: int, dynamic: bool) -> None:
+    """The card and the I/O contract as ONNX metadata (``rsadapt.card``, ``rsadapt.io``)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+    card = model.card.to_dict()
+    meta = {
+        "rsadapt.card": json.dumps(card, default=str),
+        "rsadapt.io": json.dumps({"inputs": "left, right: float32 Bx{c}xHxW raw band values".format(c=model.in_chans),
+                                  "outputs": "disparity: float32 Bx1xHxW left-view signed px (x_right = x - d); "
+                                             "valid: bool Bx1xHxW left pixel holds data",
+                                  "disp_range": list(model.disp_range), "dynamic_hw": dynamic,
+                                  "size": [height, width]}),
+    }
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(proto, str(path))
+
+
+def onnx_max_difference(path: str | Path, model, sizes, nodata: float | None = None) -> dict[str, float]:
+    """Largest |onnxruntime − torch| disparity (px) on the valid pixels at each ``(h, w)`` in ``sizes``;
+    also checks the ``valid`` output equals torch's exactly."""
+    try:
+        import onnxruntime as ort
+    except ModuleNotFoundError:
+        raise RsadaptError("checking an export needs onnxruntime (pip install onnxruntime)") from None
+    graph = ExportGraph(model.eval(), nodata=model.card.nodata if nodata is None else nodata).eval()
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    result = {}
+    for h, w in sizes:
+        left, right = example_inputs(model, h, w, seed=h * 7919 + w)
+        with torch.inference_mode():
+            disp, valid = (t.numpy() for t in graph(left, right))
+        got_disp, got_valid = session.run(list(OUTPUT_NAMES), {"left": left.numpy(), "right": right.numpy()})
+        if not np.array_equal(got_valid, valid):
+            raise RsadaptError(f"{path}: the exported validity mask differs from torch's at {h}x{w}")
+        result[f"{h}x{w}"] = float(np.abs(got_disp - disp)[valid].max()) if valid.any() else 0.0
+    return result
+
+
+def export_torchscript(model, out: str | Path, *, height: int, width: int, nodata: float | None = None) -> dict:
+    """A traced TorchScript graph of :class:`ExportGraph` at the fixed ``height`` × ``width``."""
+    import warnings
+
+    model = model.eval()
+    graph = ExportGraph(model, nodata=model.card.nodata if nodata is None else nodata).eval()
+    inputs = example_inputs(model, height, width)
+    start = time.perf_counter()
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(graph, inputs, check_trace=False)
+    out = Path(out)
+    extra = {"rsadapt.card.json": json.dumps(model.card.to_dict(), default=str)}
+    torch.jit.save(traced, str(out), _extra_files=extra)
+    return {"out": str(out), "format": "torchscript", "arch": model.arch, "tag": model.card.tag, "dynamic": False,
+            "size": [height, width], "export_s": round(time.perf_counter() - start, 1)}
+
+
+def torchscript_max_difference(path: str | Path, model, height: int, width: int) -> dict[str, float]:
+    """Largest |TorchScript − eager| disparity (px) on the valid pixels at the traced size."""
+    graph = ExportGraph(model.eval(), nodata=model.card.nodata).eval()
+    traced = torch.jit.load(str(path))
+    left, right = example_inputs(model, height, width, seed=height * 7919 + width)
+    with torch.inference_mode():
+        disp, valid = graph(left, right)
+        got_disp, got_valid = traced(left, right)
+    if not torch.equal(got_valid, valid):
+        raise RsadaptError(f"{path}: the traced validity mask differs from eager torch at {height}x{width}")
+    diff = (got_disp - disp).abs()[valid]
+    return {f"{height}x{width}": float(diff.max()) if diff.numel() else 0.0}
+
+
+def second_size(height: int, width: int) -> tuple[int, int]:
+    """Another size to check a dynamic graph at: larger, and a multiple of no divisor the networks use."""
+    return height + 19, width + 37

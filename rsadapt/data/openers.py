@@ -3,7 +3,6 @@ benchmarks are in :mod:`.openers_classic`. Each ``open_<kind>(location, options)
 understands and returns a :class:`~rsadapt.data.base.StereoDataset` (files are read by :mod:`.files`)."""
 from __future__ import annotations
 
-import json
 import re
 import warnings
 from pathlib import Path
@@ -40,10 +39,9 @@ def _read_metadata(root: Path) -> dict:
     path = root / METADATA_FILE if root.is_dir() else None
     if path is None or not path.is_file():
         return {}
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise RsadaptError(f"{path}: unreadable metadata JSON: {exc}") from None
+    from ..jsonfile import read_json
+
+    return read_json(path, "dataset metadata", require_object=True)
 
 
 def city_from_name(name: str) -> str:

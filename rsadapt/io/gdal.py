@@ -13,7 +13,6 @@ rasterio is imported lazily: reading an uncompressed TIFF, a PNG or a PFM never 
 from __future__ import annotations
 
 import io as _bytesio
-import math
 import os
 import threading
 import warnings
@@ -26,6 +25,7 @@ import numpy as np
 from ..errors import RsadaptError
 from ..utils import OutputError
 from ._common import existing_file, output_path
+from .tags import ImageInfo, georef_extratags, georef_of_page
 
 # Types GDAL 3.10 stores in a GeoTIFF (no float16, no bool).
 GDAL_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float32", "float64")
@@ -160,8 +160,6 @@ def bit_depth_of(ds, dtype) -> int:
 
 def gdal_info(path):
     """:class:`rsadapt.io.ImageInfo` of any raster GDAL opens (header only)."""
-    from .tiff import ImageInfo
-
     with open_dataset(path, "image") as ds:
         (h, w, c), dtype = dataset_layout(ds, path)
         return ImageInfo(height=h, width=w, bands=c, dtype=str(dtype), bit_depth=bit_depth_of(ds, dtype),
@@ -222,7 +220,6 @@ def georef_of_dataset(ds) -> dict[str, Any]:
         return {}
     from rasterio.io import MemoryFile
 
-    from .tiff import _georef_of
     import tifffile
 
     with _quiet(), _OPEN_LOCK, MemoryFile() as mem:
@@ -230,7 +227,7 @@ def georef_of_dataset(ds) -> dict[str, Any]:
             _apply_geo(dst, geo)
         data = mem.read()
     with tifffile.TiffFile(_bytesio.BytesIO(data)) as tif:
-        return _georef_of(tif.pages[0])
+        return georef_of_page(tif.pages[0])
 
 
 def geo_of_georef(georef: dict[str, Any] | None) -> dict[str, Any]:
@@ -240,8 +237,6 @@ def geo_of_georef(georef: dict[str, Any] | None) -> dict[str, Any]:
         return {}
     import tifffile
     from rasterio.io import MemoryFile
-
-    from .tiff import georef_extratags
 
     buf = _bytesio.BytesIO()
     tifffile.imwrite(buf, np.zeros((1, 1), np.uint8), photometric="minisblack", metadata=None, software=False,

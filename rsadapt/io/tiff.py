@@ -10,9 +10,7 @@ cloud-optimized on request. ``benchmarks/bench_io.py`` measures both.
 from __future__ import annotations
 
 import io as _bytesio
-import math
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,36 +20,8 @@ import tifffile
 from ..errors import RsadaptError
 from ..utils import atomic_write_bytes
 from ._common import existing_file, output_path
-
-# GeoTIFF (and GDAL's metadata, nodata and RPC) tags carried from inputs to outputs: code -> (name, TIFF data type).
-GEO_TAGS: dict[int, tuple[str, str]] = {
-    33550: ("ModelPixelScale", "d"),
-    33922: ("ModelTiepoint", "d"),
-    34264: ("ModelTransformation", "d"),
-    34735: ("GeoKeyDirectory", "H"),
-    34736: ("GeoDoubleParams", "d"),
-    34737: ("GeoAsciiParams", "s"),
-    42112: ("GDAL_METADATA", "s"),
-    42113: ("GDAL_NODATA", "s"),
-    50844: ("RPCCoefficient", "d"),
-}
-_GEO_CODES = {name: code for code, (name, _) in GEO_TAGS.items()}
-GDAL_NODATA = 42113
-
-
-@dataclass
-class ImageInfo:
-    """What a file holds, read from its header where the format allows (TIFF, PNG, PFM, NPZ)."""
-
-    height: int
-    width: int
-    bands: int
-    dtype: str
-    bit_depth: int
-    georef: dict[str, Any] = field(default_factory=dict)
-    nodata: float | None = None  # from a GDAL_NODATA tag, when present
-    format: str = ""
-
+from .tags import (GDAL_NODATA, GEO_TAGS, ImageInfo, format_nodata, georef_extratags,  # noqa: F401  (public here)
+                   georef_of_page)
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
@@ -176,26 +146,6 @@ def to_hwc(arr: np.ndarray, axes: str) -> np.ndarray:
     return arr.reshape(arr.shape[0], arr.shape[1], -1)
 
 
-def _tag_value(tag) -> Any:
-    value = tag.value
-    if isinstance(value, bytes):
-        value = value.decode("ascii", "replace")
-    if isinstance(value, str):
-        return value.rstrip("\x00")
-    if isinstance(value, (tuple, list)):
-        return [v.item() if hasattr(v, "item") else v for v in value]
-    return value.item() if hasattr(value, "item") else value
-
-
-def _georef_of(page) -> dict[str, Any]:
-    out = {}
-    for code, (name, _) in GEO_TAGS.items():
-        tag = page.tags.get(code)
-        if tag is not None:
-            out[name] = _tag_value(tag)
-    return out
-
-
 def parse_nodata_text(text, where: str) -> float | None:
     """A GDAL_NODATA string as a float (``"-999"``, ``"nan"``, ``"inf"``)."""
     if text is None:
@@ -267,7 +217,7 @@ def read_tiff_with_tags(path, engine: str = "auto") -> tuple[np.ndarray, dict[st
     decoded by the engine :func:`gdal_decodes` picks (``engine="tifffile"`` / ``"rasterio"`` forces one)."""
     check_engine(engine)
     with open_tiff(path) as tif:
-        return _decode(tif, existing_file(path), engine), _georef_of(tif.pages[0])
+        return _decode(tif, existing_file(path), engine), georef_of_page(tif.pages[0])
 
 
 def tiff_info(path) -> ImageInfo:
@@ -279,7 +229,7 @@ def tiff_info(path) -> ImageInfo:
         bands = int(np.prod([shape[i] for i in rest])) if rest else 1
         page = tif.pages[0]
         bits = page.bitspersample
-        georef = _georef_of(page)
+        georef = georef_of_page(page)
         return ImageInfo(height=int(shape[yi]), width=int(shape[xi]), bands=bands, dtype=str(series.dtype),
                          bit_depth=int(max(bits) if isinstance(bits, tuple) else bits), georef=georef,
                          nodata=parse_nodata_text(georef.get("GDAL_NODATA"), str(path)), format="tiff")
@@ -318,7 +268,7 @@ def read_georef(path) -> dict[str, Any]:
         existing_file(path)
         return {}
     with open_tiff(path, whole=False) as tif:
-        georef = _georef_of(tif.pages[0])
+        georef = georef_of_page(tif.pages[0])
     if _sidecars(path):
         from .gdal import read_dataset_georef
 
@@ -327,35 +277,6 @@ def read_georef(path) -> dict[str, Any]:
             if not any(n in georef for n in names):
                 georef.update({n: seen[n] for n in names if n in seen})
     return georef
-
-
-def georef_extratags(georef: dict[str, Any] | None, *, nodata: float | None = None) -> list[tuple]:
-    """tifffile ``extratags`` writing ``georef`` (names or codes as keys) and, when given, ``nodata``."""
-    tags: dict[int, Any] = {}
-    for key, value in (georef or {}).items():
-        code = key if isinstance(key, int) else _GEO_CODES.get(key)
-        if code not in GEO_TAGS:
-            raise RsadaptError(f"unknown georeference tag {key!r} (known: {', '.join(_GEO_CODES)})")
-        tags[code] = value
-    if nodata is not None:
-        tags[GDAL_NODATA] = format_nodata(nodata)
-    out = []
-    for code, value in sorted(tags.items()):
-        dtype = GEO_TAGS[code][1]
-        if dtype == "s":
-            out.append((code, "s", 0, str(value), True))
-        else:
-            values = tuple(value) if isinstance(value, (list, tuple, np.ndarray)) else (value,)
-            out.append((code, dtype, len(values), values, True))
-    return out
-
-
-def format_nodata(nodata: float) -> str:
-    """GDAL's textual nodata: ``-999``, ``0.5``, ``nan``, ``inf``."""
-    v = float(nodata)
-    if math.isfinite(v) and v == int(v):
-        return str(int(v))
-    return repr(v)
 
 
 def _write(path, data: np.ndarray, **kwargs) -> None:

@@ -223,3 +223,72 @@ def test_known_negative_shift_is_learned():
     interior = (pred - target)[:, :, 4:-4, 8:-16].abs()  # right border: matches leave the image
     epe = interior.mean(dim=(1, 2, 3))
     assert (epe < 1.0).all(), epe.tolist()
+
+
+def _plain_forward(model, left, right):
+    """The network through PyTorch's own convs (``no_grad``: BN folded afresh each call, no oneDNN
+    post-ops, no one-output-head rewrite, no cache)."""
+    from rsadapt_cfnet import blocks
+
+    saved = blocks._onednn
+    blocks._onednn = lambda x: False
+    try:
+        with torch.no_grad():
+            return model(left, right).disparity
+    finally:
+        blocks._onednn = saved
+
+
+def _float_noise_apart(a, b):
+    """As the golden test: the integer cascade samples (floor / ceil of the search range) may round
+    differently at a few pixels, so mean and 99th percentile, not the maximum."""
+    diff = (a - b).abs().flatten()
+    assert float(diff.mean()) < 1e-3 and float(diff.quantile(0.99)) < 1e-2, (diff.mean(), diff.max())
+
+
+def test_fast_inference_equals_reference_ops_and_follows_weight_changes():
+    """The inference path (cached folded BN, fused residual sums, one-output heads as 2D convs,
+    chunked Mish) gives the reference ops' output; after the weights change in place or in a copy
+    it gives exactly what a fresh model with those weights gives (no stale cached weights)."""
+    import copy
+
+    torch.manual_seed(0)
+    model = cfnet_tiny(disp_range=SIGNED).eval()
+    left, right = _pair(h=64, w=96, seed=3)
+    with torch.inference_mode():
+        fast = model(left, right).disparity
+    _float_noise_apart(fast, _plain_forward(model, left, right))
+
+    def fresh(state):
+        twin = cfnet_tiny(disp_range=SIGNED).eval()
+        twin.load_state_dict(state)
+        with torch.inference_mode():
+            return twin(left, right).disparity
+
+    copied = copy.deepcopy(model)  # carries the cache, keyed to the original's tensors
+    with torch.no_grad():
+        copied.feature_extraction.firstconv[0][0].weight.mul_(0.5)
+    with torch.inference_mode():
+        halved = copied(left, right).disparity
+        assert torch.equal(model(left, right).disparity, fast)
+    assert (halved - fast).abs().max() > 1e-2 and torch.equal(halved, fresh(copied.state_dict()))
+    model.load_state_dict(cfnet_tiny(disp_range=SIGNED).state_dict())  # in place: the cache is stale
+    with torch.inference_mode():
+        changed = model(left, right).disparity
+    assert (changed - fast).abs().max() > 1e-2 and torch.equal(changed, fresh(model.state_dict()))
+
+
+@pytest.mark.parametrize("channels,depth,bias", [(5, 7, False), (3, 2, True)])
+def test_single_output_and_residual_convs_match_conv3d(channels, depth, bias):
+    from rsadapt_cfnet import blocks
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(2, channels, depth, 9, 11, generator=g)
+    w1, w4 = torch.randn(1, channels, 3, 3, 3, generator=g), torch.randn(4, channels, 3, 3, 3, generator=g)
+    b = torch.randn(1, generator=g) if bias else None
+    residual = torch.randn(2, 4, depth, 9, 11, generator=g)
+    with torch.inference_mode():
+        one = blocks.conv3d(x, w1, b, (1, 1, 1), (1, 1, 1))
+        summed = blocks.conv3d(x, w4, None, (1, 1, 1), (1, 1, 1), add=residual)
+    assert torch.allclose(one, F.conv3d(x, w1, b, 1, 1), atol=1e-4)
+    assert torch.allclose(summed, F.conv3d(x, w4, None, 1, 1) + residual, atol=1e-4)

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 import rsadapt
 from rsadapt.errors import RsadaptError
 from rsadapt_hmsmnet.blocks import central_gradients, concat_cost_volume
+from rsadapt_hmsmnet.model import hmsmnet_tiny
 
 
 def count(model) -> int:
@@ -160,3 +161,32 @@ def test_trains_at_batch_one_on_a_small_crop_with_a_narrow_range():
     out = model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64))
     out.disparity.mean().backward()
     assert out.disparity.shape == (1, 1, 64, 64) and torch.isfinite(out.disparity).all()
+
+
+def test_fused_inference_matches_reference_ops_and_follows_weight_changes():
+    """Inference (BN folded and cached, activations and residual sums fused into oneDNN convs,
+    channels-last volumes) is as close to the float64 reference as the float32 reference modules
+    (autograd on: the plain Sequential path) are, also after new weights are loaded in place."""
+    import copy
+
+    torch.manual_seed(0)
+    model = hmsmnet_tiny(disp_range=(-32, 16)).eval()
+    left = torch.rand(1, 3, 48, 80)
+    right = torch.roll(left, 3, 3)
+
+    def both():
+        with torch.inference_mode():
+            fast = model(left, right).disparity
+        with torch.enable_grad():
+            ref = model(left, right).disparity.detach()
+        with torch.no_grad():
+            exact = copy.deepcopy(model).double()(left.double(), right.double()).disparity.float()
+        fast_err, ref_err = (fast - exact).abs(), (ref - exact).abs()
+        assert float(fast_err.mean()) < 2 * float(ref_err.mean()) + 1e-6, (fast_err.mean(), ref_err.mean())
+        assert float(fast_err.max()) < 1e-3
+        return fast
+
+    before = both()
+    other = hmsmnet_tiny(disp_range=(-32, 16))
+    model.load_state_dict(other.state_dict())
+    assert (both() - before).abs().max() > 1e-2

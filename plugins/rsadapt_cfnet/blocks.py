@@ -15,16 +15,49 @@ def _onednn(x: torch.Tensor) -> bool:
     return x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
 
 
-def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding) -> torch.Tensor:
-    """3D convolution that always takes oneDNN on CPU float32, on channels-last volumes: PyTorch's
-    backend heuristic sends batch-1 volumes with N·C·D·H ≤ 20480 to its native kernel (4–40× slower for
-    CFNet's cost volumes), and oneDNN runs these small-channel volumes faster channels-last (NDHWC) than
-    NCDHW. The output stays channels-last, so a chain of convs converts the layout once."""
+def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, add: torch.Tensor | None = None) -> torch.Tensor:
+    """3D convolution (+ ``add``, a residual of the output's shape) that always takes oneDNN on CPU
+    float32, on channels-last volumes: PyTorch's backend heuristic sends batch-1 volumes with
+    N·C·D·H ≤ 20480 to its native kernel (4–40× slower for CFNet's cost volumes), and oneDNN runs
+    these small-channel volumes faster channels-last (NDHWC) than NCDHW. The output stays
+    channels-last, so a chain of convs converts the layout once. At inference the residual sum is
+    oneDNN's post-op (the same sum, one pass fewer), and a one-output head (the classifiers) runs as
+    a 2D conv per candidate plane, 2.5–3× faster than oneDNN's 3D kernel for one output channel."""
     if _onednn(x):
         cl = torch.channels_last_3d
-        return torch.ops.aten.mkldnn_convolution(x.contiguous(memory_format=cl), weight.contiguous(memory_format=cl),
-                                                 bias, list(padding), list(stride), [1, 1, 1], 1)
-    return F.conv3d(x, weight, bias, stride, padding)
+        x = x.contiguous(memory_format=cl)
+        if not torch.is_grad_enabled():
+            if weight.shape[0] == 1 and add is None and tuple(stride) == (1, 1, 1):
+                return _single_output_conv3d(x, weight, bias, padding)
+            if add is not None:
+                return torch.ops.mkldnn._convolution_pointwise.binary(
+                    x, add.contiguous(memory_format=cl), weight.contiguous(memory_format=cl), bias, list(padding),
+                    list(stride), [1, 1, 1], 1, "add", None, None, [], None)
+        out = torch.ops.aten.mkldnn_convolution(x, weight.contiguous(memory_format=cl), bias, list(padding),
+                                                list(stride), [1, 1, 1], 1)
+    else:
+        out = F.conv3d(x, weight, bias, stride, padding)
+    return out if add is None else out + add
+
+
+def _single_output_conv3d(x: torch.Tensor, weight: torch.Tensor, bias, padding) -> torch.Tensor:
+    """Stride-1 3D conv to one channel: each candidate plane goes through one 2D conv whose kD
+    outputs are the kernel's depth taps, and output plane d sums tap k of plane d + k − pad.
+    Float-noise equal to the 3D conv (another summation order)."""
+    b, c, d, h, w = x.shape
+    kd, pd = weight.shape[2], padding[0]
+    planes = x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w)  # a view of the channels-last volume
+    taps = F.conv2d(planes, weight[0].transpose(0, 1), None, 1, list(padding[1:]))
+    taps = taps.view(b, d, kd, *taps.shape[-2:])
+    out_d = d + 2 * pd - kd + 1
+    out = taps.new_zeros(b, out_d, *taps.shape[-2:])
+    for k in range(kd):  # kD (3) slice additions
+        lo, hi = max(0, pd - k), min(out_d, d + pd - k)
+        if lo < hi:
+            out[:, lo:hi] += taps[:, lo + k - pd:hi + k - pd, k]
+    if bias is not None:
+        out += bias[0]
+    return out.unsqueeze(1)
 
 
 def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, output_padding) -> torch.Tensor:
@@ -38,15 +71,48 @@ def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, paddin
     return F.conv_transpose3d(x, weight, bias, stride, padding, output_padding)
 
 
-def mish(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
-    """Mish, x·tanh(softplus(x)). Without autograd it is computed as x − 2x / ((1 + eˣ)² + 1): one
-    exponential and three cheap passes, about twice as fast as ``F.mish`` on CPU (its log1p and tanh
-    dominate these cost volumes), equal to it within 2e-6 absolute; eˣ overflowing gives x exactly."""
-    if torch.is_grad_enabled() and x.requires_grad:
+_CHUNK = 1 << 16  # elements per Mish pass: the exponential and the four cheap passes stay in the L2 cache
+
+
+def _flat(x: torch.Tensor):
+    """1-D view of a dense tensor in its memory order (contiguous or channels-last), else None."""
+    if x.is_contiguous():
+        return x.view(-1)
+    for fmt, perm in ((torch.channels_last, (0, 2, 3, 1)), (torch.channels_last_3d, (0, 2, 3, 4, 1))):
+        if x.dim() == len(perm) and x.is_contiguous(memory_format=fmt):
+            return x.permute(perm).reshape(-1)
+    return None
+
+
+def mish(x: torch.Tensor, inplace: bool = False, add: torch.Tensor | None = None) -> torch.Tensor:
+    """Mish, x·tanh(softplus(x)), of ``x`` (+ ``add`` when given: the residual sum is formed inside
+    the same passes). Without autograd it is computed as x − 2x / ((1 + eˣ)² + 1): one exponential
+    and three cheap passes, about twice as fast as ``F.mish`` on CPU (its log1p and tanh dominate
+    these cost volumes), equal to it within 2e-6 absolute; eˣ overflowing gives x exactly. The passes
+    run over cache-sized chunks, with one small scratch buffer instead of a full-size temporary.
+    ``inplace`` (and ``add``) overwrite ``x``."""
+    if torch.is_grad_enabled() and (x.requires_grad or (add is not None and add.requires_grad)):
+        if add is not None:
+            x = x + add
         return F.mish(x, inplace=inplace)
-    t = torch.exp(x)
-    t.add_(1).square_().add_(1)
-    return torch.addcdiv(x, x, t, value=-2, out=x if inplace else t)
+    out = x if inplace or add is not None else torch.empty_like(x)
+    flat_x, flat_out = _flat(x), _flat(out)
+    flat_add = None if add is None else _flat(add) if add.stride() == x.stride() else None
+    if flat_x is None or out.stride() != x.stride() or (add is not None and flat_add is None):
+        if add is not None:
+            x = x.add_(add)
+        t = torch.exp(x)
+        t.add_(1).square_().add_(1)
+        return torch.addcdiv(x, x, t, value=-2, out=out)
+    scratch = x.new_empty(min(_CHUNK, flat_x.numel()))
+    for start in range(0, flat_x.numel(), _CHUNK):
+        part = flat_x[start:start + _CHUNK]
+        if flat_add is not None:
+            part.add_(flat_add[start:start + _CHUNK])
+        t = torch.exp(part, out=scratch[:part.numel()])
+        t.add_(1).square_().add_(1)
+        torch.addcdiv(part, part, t, value=-2, out=flat_out[start:start + _CHUNK])
+    return out
 
 
 class Mish(nn.Module):
@@ -64,29 +130,58 @@ def _folded(conv_weight: torch.Tensor, bn: nn.modules.batchnorm._BatchNorm, out_
     return conv_weight * scale.view(shape), bn.bias - bn.running_mean * scale
 
 
+def _folded_cached(owner: nn.Module, conv_weight: torch.Tensor, bn: nn.modules.batchnorm._BatchNorm,
+                   out_dim: int = 0, memory_format=torch.contiguous_format):
+    """:func:`_folded`, kept between calls without autograd (inference): recomputed when any of the
+    five tensors is replaced or changed in place (``load_state_dict``, an optimiser step, ``.to()``),
+    which their storage address and version counter tell. With autograd (eval-mode BN under training,
+    e.g. frozen BN) it is folded afresh, so gradients reach the weights."""
+    if torch.is_grad_enabled():
+        return _folded(conv_weight, bn, out_dim)
+    parts = (conv_weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in parts) + (bn.eps,)
+    cached = owner.__dict__.get("_folded_cache")
+    if cached is None or cached[0] != key:
+        with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable
+            weight, bias = _folded(conv_weight, bn, out_dim)
+            cached = (key, weight.contiguous(memory_format=memory_format), bias)
+        owner.__dict__["_folded_cache"] = cached
+    return cached[1], cached[2]
+
+
 class Conv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return conv3d(x, self.weight, self.bias, self.stride, self.padding)
 
 
 class ConvBN2d(nn.Sequential):
-    """``Sequential(conv, bn)`` (state_dict keys ``.0``/``.1``) with BN folded into the conv in eval mode."""
+    """``Sequential(conv, bn)`` (state_dict keys ``.0``/``.1``) with BN folded into the conv in eval
+    mode; ``add`` (a residual of the output's shape) is summed onto the output, at inference as
+    oneDNN's post-op on channels-last maps."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
         conv, bn = self[0], self[1]
         if bn.training:
-            return bn(conv(x))
-        weight, bias = _folded(conv.weight, bn)
-        return F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation)
+            out = bn(conv(x))
+            return out if add is None else out + add
+        weight, bias = _folded_cached(self, conv.weight, bn)
+        if (add is not None and not torch.is_grad_enabled() and _onednn(x) and conv.groups == 1
+                and x.is_contiguous(memory_format=torch.channels_last)):
+            return torch.ops.mkldnn._convolution_pointwise.binary(
+                x, add.contiguous(memory_format=torch.channels_last), weight, bias, list(conv.padding),
+                list(conv.stride), list(conv.dilation), 1, "add", None, None, [], None)
+        out = F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation)
+        return out if add is None else out + add
 
 
 class ConvBN3d(nn.Sequential):
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
         conv, bn = self[0], self[1]
         if bn.training:
-            return bn(conv(x))
-        weight, bias = _folded(conv.weight, bn)
-        return conv3d(x, weight, bias, conv.stride, conv.padding)
+            out = bn(conv(x))
+            return out if add is None else out + add
+        weight, bias = _folded_cached(self, conv.weight, bn, memory_format=torch.channels_last_3d)
+        return conv3d(x, weight, bias, conv.stride, conv.padding, add=add)
 
 
 class DeconvBN3d(nn.Sequential):
@@ -96,7 +191,7 @@ class DeconvBN3d(nn.Sequential):
         deconv, bn = self[0], self[1]
         if bn.training:
             return bn(deconv(x))
-        weight, bias = _folded(deconv.weight, bn, out_dim=1)  # transposed weights are in×out×k…
+        weight, bias = _folded_cached(self, deconv.weight, bn, out_dim=1)  # transposed weights are in×out×k…
         return conv_transpose3d(x, weight, bias, deconv.stride, deconv.padding, deconv.output_padding)
 
 
@@ -126,8 +221,7 @@ class BasicBlock(nn.Module):
             self.downsample = ConvBN2d(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.conv2(self.conv1(x))
-        return out + (self.downsample(x) if self.downsample is not None else x)
+        return self.conv2(self.conv1(x), add=self.downsample(x) if self.downsample is not None else x)
 
 
 class ConvBNMish(nn.Module):
@@ -173,7 +267,7 @@ class PyramidPooling(nn.Module):
         for kernel, path in zip(pool_kernels(h, w, len(self.path_module_list)), self.path_module_list):
             pooled = path(F.avg_pool2d(x, kernel, stride=kernel))
             total = total + 0.25 * F.interpolate(pooled, size=(h, w), mode="bilinear", align_corners=False)
-        return mish(total / 2.0)
+        return mish(total / 2.0, inplace=True)
 
 
 def _upconv(in_ch: int, out_ch: int) -> nn.Sequential:
@@ -231,6 +325,15 @@ class FeatureExtraction(nn.Module):
         return out
 
 
+def residual(block: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``block(x) + x`` for a block ending in a conv+BN, the sum fused into that conv at inference."""
+    *body, last = block
+    h = x
+    for layer in body:
+        h = layer(h)
+    return last(h, add=x)
+
+
 def residual_pair(in_ch: int, out_ch: int) -> tuple[nn.Sequential, nn.Sequential]:
     """Two 3D conv pairs: the first ends in Mish, the second is added to its input (``dres0``/``dres1``)."""
     first = nn.Sequential(conv_bn_3d(in_ch, out_ch, 3, 1, 1), Mish(),
@@ -257,8 +360,8 @@ class Hourglass(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv2 = self.conv2(self.conv1(x))
         conv4 = self.conv4(self.conv3(conv2))
-        conv5 = mish(self.conv5(conv4) + self.redir2(conv2))
-        return mish(self.conv6(conv5) + self.redir1(x))
+        conv5 = mish(self.conv5(conv4), add=self.redir2(conv2))
+        return mish(self.conv6(conv5), add=self.redir1(x))
 
 
 class HourglassUp(nn.Module):
@@ -289,8 +392,8 @@ class HourglassUp(nn.Module):
         conv2 = self.conv2(down16)
         down32 = self.combine2(torch.cat((self.conv3(conv2), volume32), 1))
         conv4 = self.conv4(down32)
-        conv8 = mish(self.conv8(conv4) + self.redir2(conv2))
-        return mish(self.conv9(conv8) + self.redir1(x))
+        conv8 = mish(self.conv8(conv4), add=self.redir2(conv2))
+        return mish(self.conv9(conv8), add=self.redir1(x))
 
 
 def classifier(ch: int) -> nn.Sequential:

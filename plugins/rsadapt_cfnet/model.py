@@ -33,7 +33,7 @@ from rsadapt.api import check_disp_range
 from rsadapt.errors import RsadaptError
 
 from . import cost
-from .blocks import FeatureExtraction, Hourglass, HourglassUp, classifier, residual_pair
+from .blocks import FeatureExtraction, Hourglass, HourglassUp, classifier, residual, residual_pair
 
 DIVISOR = 32  # five stride-2 levels in the feature net
 RANGE_DIVISOR = 32  # the 1/32 volume needs whole candidates
@@ -191,8 +191,7 @@ class CFNet(nn.Module):
         costs = []
         for (first, second), volume in zip(((self.dres0, self.dres1), (self.dres0_5, self.dres1_5),
                                             (self.dres0_6, self.dres1_6)), volumes):
-            x = first(volume)
-            costs.append(second(x) + x)
+            costs.append(residual(second, first(volume)))
         merged = self.combine1(*costs)
         refined = self.dres3(merged)
         prob, disp, values = cost.regress_grid(self.classif2(refined).squeeze(1), first8)
@@ -218,8 +217,7 @@ class CFNet(nn.Module):
 
     def _cascade_stage(self, tag: str, level: int, groups: int, fl: dict, fr: dict, samples, size, outputs: list):
         volume = cost.cascade_volume(fl, fr, level, samples, groups, bilinear=self.differentiable_range)
-        x = getattr(self, f"confidence0_{tag}")(volume)
-        cost0 = getattr(self, f"confidence1_{tag}")(x) + x
+        cost0 = residual(getattr(self, f"confidence1_{tag}"), getattr(self, f"confidence0_{tag}")(volume))
         mid = getattr(self, f"confidence2_{tag}")(cost0)
         out = getattr(self, f"confidence3_{tag}")(mid)
         prob, disp = cost.regress_samples(getattr(self, f"confidence_classif1_{tag}")(out).squeeze(1), samples)

@@ -17,7 +17,76 @@ LEAKY_SLOPE = 0.2
 REFINE_SLOPE = 0.3
 
 
-class ConvBnAct2d(nn.Sequential):
+def _onednn_inference(x: torch.Tensor) -> bool:
+    """CPU float32 without autograd: the convs run fused through oneDNN (see :func:`fused_conv`)."""
+    return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32
+            and torch.backends.mkldnn.is_available())
+
+
+def _folded(owner: nn.Module, conv: nn.Module, bn: nn.modules.batchnorm._BatchNorm, out_dim: int):
+    """Conv weight and bias with the eval-mode BN folded in, cached on ``owner`` until one of the
+    tensors is replaced or changed in place (storage address and version counter)."""
+    parts = (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in parts) + (bn.eps,)
+    cached = owner.__dict__.get("_folded_cache")
+    if cached is None or cached[0] != key:
+        with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable
+            scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+            shape = [1] * conv.weight.dim()
+            shape[out_dim] = -1
+            weight = conv.weight * scale.view(shape)
+            if weight.dim() == 5 and out_dim == 0:
+                weight = weight.contiguous(memory_format=torch.channels_last_3d)
+            cached = (key, weight, bn.bias - bn.running_mean * scale)
+        owner.__dict__["_folded_cache"] = cached
+    return cached[1], cached[2]
+
+
+def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act: str | None, slope: float,
+               add: torch.Tensor | None = None) -> torch.Tensor:
+    """Inference conv (2D, 3D or transposed 3D) + optional residual ``add`` + activation as one oneDNN
+    primitive on channels-last maps; the output stays channels-last.
+
+    PyTorch's own dispatch sends small volumes (batch 1, N·C·D·H ≤ 20480: every 3D conv of
+    ``hmsmnet_lite`` and the coarse ones of ``hmsmnet``) and all transposed 3D convs to its native
+    kernels, 5–10× slower than oneDNN, and runs BN and the activation as separate passes."""
+    fmt = torch.channels_last_3d if x.dim() == 5 else torch.channels_last
+    x = x.contiguous(memory_format=fmt)
+    attr, scalars = {"relu": ("relu", []), "leaky": ("leaky_relu", [slope]), None: ("none", [])}[act]
+    if isinstance(conv, nn.ConvTranspose3d):
+        if add is not None:
+            raise ValueError("fused_conv: no residual for a transposed conv")
+        return torch.ops.mkldnn._convolution_transpose_pointwise(
+            x, weight, bias, list(conv.padding), list(conv.output_padding), list(conv.stride), list(conv.dilation),
+            conv.groups, attr, scalars, "")
+    weight = weight.contiguous(memory_format=fmt)
+    if add is not None:
+        return torch.ops.mkldnn._convolution_pointwise.binary(
+            x, add.contiguous(memory_format=fmt), weight, bias, list(conv.padding), list(conv.stride),
+            list(conv.dilation), conv.groups, "add", None, None if act is None else attr, scalars, "")
+    return torch.ops.mkldnn._convolution_pointwise(x, weight, bias, list(conv.padding), list(conv.stride),
+                                                   list(conv.dilation), conv.groups, attr, scalars, "")
+
+
+class _ConvBnAct(nn.Sequential):
+    """``Sequential(conv, bn[, act])`` (state_dict keys ``.0``/``.1``); at inference BN is folded
+    into the conv and the activation (and a residual ``add``, added before it) fused into it."""
+
+    act: str | None = None
+    slope: float = LEAKY_SLOPE
+
+    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+        conv, bn = self[0], self[1]
+        if bn.training or not _onednn_inference(x):
+            out = bn(conv(x))
+            if add is not None:
+                out = out + add
+            return self[2](out) if len(self) > 2 else out
+        weight, bias = _folded(self, conv, bn, 1 if isinstance(conv, nn.ConvTranspose3d) else 0)
+        return fused_conv(x, conv, weight, bias, self.act, self.slope, add)
+
+
+class ConvBnAct2d(_ConvBnAct):
     def __init__(self, in_ch: int, out_ch: int, kernel: int, stride: int = 1, dilation: int = 1,
                  act: str | None = "relu", slope: float = LEAKY_SLOPE) -> None:
         layers: list[nn.Module] = [
@@ -30,15 +99,17 @@ class ConvBnAct2d(nn.Sequential):
         elif act == "leaky":
             layers.append(nn.LeakyReLU(slope, inplace=True))
         super().__init__(*layers)
+        self.act, self.slope = (act if act in ("relu", "leaky") else None), slope
 
 
-class ConvBnAct3d(nn.Sequential):
+class ConvBnAct3d(_ConvBnAct):
     def __init__(self, in_ch: int, out_ch: int, stride: int = 1, transposed: bool = False) -> None:
         if transposed:  # kernel 4, stride 2, padding 1 doubles D, H and W exactly (Keras 'same')
             conv: nn.Module = nn.ConvTranspose3d(in_ch, out_ch, 4, 2, padding=1, bias=False)
         else:
             conv = nn.Conv3d(in_ch, out_ch, 3, stride, padding=1, bias=False)
         super().__init__(conv, nn.BatchNorm3d(out_ch), nn.LeakyReLU(LEAKY_SLOPE, inplace=True))
+        self.act, self.slope = "leaky", LEAKY_SLOPE
 
 
 class ResidualBlock(nn.Module):
@@ -50,6 +121,10 @@ class ResidualBlock(nn.Module):
         self.conv2 = ConvBnAct2d(channels, channels, 3, dilation=dilation, act=None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.conv2[1].training and _onednn_inference(x):  # sum and ReLU fused into conv2
+            conv, bn = self.conv2[0], self.conv2[1]
+            weight, bias = _folded(self.conv2, conv, bn, 0)
+            return fused_conv(self.conv1(x), conv, weight, bias, "relu", 0.0, add=x)
         return F.relu(self.conv2(self.conv1(x)) + x)
 
 
@@ -76,7 +151,8 @@ def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, kmin: int, kmax:
     image both halves are zero (as the authors' Keras code pads the pair).
 
     Built without a loop over k: the right map is zero-padded so that every shift is a window of one
-    ``unfold`` view, then the windows are reordered and copied once into the output.
+    ``unfold`` view, the left half is selected by a D×W in-image mask, and both are written once into
+    a B×D×H×W×2C buffer, returned as its channels-last B×2C×D×H×W view (the 3D convs' layout).
     """
     b, c, h, w = left.shape
     pad_left, pad_right = max(kmax - 1, 0), max(-kmin, 0)
@@ -84,15 +160,12 @@ def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, kmin: int, kmax:
     windows = padded.unfold(3, w, 1)  # B×C×H×O×W view: windows[..., o, x] = padded[..., o + x]
     # right[x − k] = padded[x − k + pad_left]  →  window o = pad_left − k, k ascending = o descending.
     shifted = windows[:, :, :, pad_left - kmax + 1:pad_left - kmin + 1].flip(3).permute(0, 1, 3, 2, 4)
-    volume = left.new_empty(b, 2 * c, kmax - kmin, h, w)
-    volume[:, :c] = left.unsqueeze(2)
+    x = torch.arange(w, device=left.device)
+    k = torch.arange(kmin, kmax, device=left.device)
+    inside = ((x[None, :] - k[:, None]) >= 0) & ((x[None, :] - k[:, None]) < w)  # D×W
+    volume = left.new_empty(b, kmax - kmin, h, w, 2 * c).permute(0, 4, 1, 2, 3)
+    volume[:, :c] = torch.where(inside[:, None, :], left.unsqueeze(2), left.new_zeros(()))
     volume[:, c:] = shifted
-    # zero the left half where the right column x − k is outside [0, w)
-    for i, k in enumerate(range(kmin, kmax)):
-        if k > 0:
-            volume[:, :c, i, :, :min(k, w)] = 0
-        elif k < 0:
-            volume[:, :c, i, :, max(w + k, 0):] = 0
     return volume
 
 
@@ -131,7 +204,7 @@ class Hourglass3d(nn.Module):
         x5 = self.up2(x4) + x1
         if x5.shape[-3:] == (d, h, w):
             return x5
-        return x5[:, :, :d, :h, :w].contiguous()  # a strided view would push the next conv off oneDNN
+        return x5[:, :, :d, :h, :w].clone(memory_format=torch.preserve_format)  # dense, layout kept
 
 
 class AttentionFusion(nn.Module):
@@ -162,7 +235,10 @@ class DisparityRegression(nn.Module):
                              persistent=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        cost = self.conv(volume).squeeze(1)  # B×D×H×W
+        if _onednn_inference(volume):
+            cost = fused_conv(volume, self.conv, self.conv.weight, self.conv.bias, None, 0.0).squeeze(1)
+        else:
+            cost = self.conv(volume).squeeze(1)  # B×D×H×W
         prob = torch.softmax(-cost, dim=1)
         return torch.einsum("bdhw,d->bhw", prob, self.candidates).unsqueeze(1)
 

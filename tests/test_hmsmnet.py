@@ -1,17 +1,17 @@
-"""HMSMNet plugin: size, signed candidates, cost volume, band adaptation, known-shift learning."""
+"""HMSMNet plugin: size, range rounding, signed candidates, cost volume, fused inference. The contracts every
+network keeps (bad inputs, band adaptation, odd sizes, learning a known shift) are in test_models_registry."""
 from __future__ import annotations
 
-import math
-
-import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 import rsadapt
 from rsadapt.errors import RsadaptError
 from rsadapt_hmsmnet.blocks import central_gradients, concat_cost_volume
-from rsadapt_hmsmnet.model import hmsmnet_tiny
+
+
+def hmsmnet_tiny(**kwargs):
+    return rsadapt.create_model("hmsmnet_tiny", **kwargs)
 
 
 def count(model) -> int:
@@ -29,28 +29,12 @@ def test_lite_is_about_a_quarter_and_tiny_smaller():
     assert tiny < lite
 
 
-@pytest.mark.parametrize("shape", [(1, 3, 50, 77), (2, 3, 64, 128)])
-def test_any_size_output_shapes(shape):
-    torch.manual_seed(0)
-    model = rsadapt.create_model("hmsmnet_tiny", disp_range=(-24, 20))
-    left, right = torch.randn(shape), torch.randn(shape)
-    out = model(left, right)
-    b, _, h, w = shape
-    assert out.disparity.shape == (b, 1, h, w)
-    assert [p.scale for p in out.multiscale] == [16, 8, 4, 1]
-    for p in out.multiscale:
-        assert p.disparity.shape == (b, 1, math.ceil(h / p.scale), math.ceil(w / p.scale))
-    (out.disparity.mean() + sum(p.disparity.mean() for p in out.multiscale)).backward()
-    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
-
-
 def test_range_rounded_outward_to_16_and_validated():
     assert rsadapt.create_model("hmsmnet_tiny", disp_range=(-20, 10)).disp_range == (-32, 16)
     assert rsadapt.create_model("hmsmnet_tiny", disp_range=(-32, 16)).disp_range == (-32, 16)
     for bad in [(5, 5), (10, -3)]:
         with pytest.raises(RsadaptError, match="dmin < dmax"):
             rsadapt.create_model("hmsmnet_tiny", disp_range=bad)
-    from rsadapt_hmsmnet.model import hmsmnet_tiny
     with pytest.raises(RsadaptError, match="dmin < dmax"):
         hmsmnet_tiny(disp_range=(8, 4))
     with pytest.raises(RsadaptError, match="unknown argument"):
@@ -93,64 +77,6 @@ def test_central_differences():
     assert torch.equal(gx[..., 0], torch.full_like(gx[..., 0], 3.0))  # replicated border
 
 
-def test_rgb_weights_load_into_one_band_model_as_band_sums():
-    torch.manual_seed(0)
-    rgb = rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16), in_chans=3).eval()
-    gray = rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16), in_chans=1).eval()
-    gray.load_state_dict(rgb.state_dict(), strict=True)
-    assert torch.allclose(gray.features.conv1[0].weight, rgb.features.conv1[0].weight.sum(1, keepdim=True))
-    left, right = torch.randn(1, 1, 32, 48), torch.randn(1, 1, 32, 48)
-    with torch.inference_mode():
-        a = rgb(left.expand(-1, 3, -1, -1), right.expand(-1, 3, -1, -1)).disparity
-        b = gray(left, right).disparity
-    assert torch.allclose(a, b, atol=1e-3)  # float noise through ten residual blocks
-
-
-def test_bad_inputs_raise_rsadapt_error():
-    model = rsadapt.create_model("hmsmnet_tiny")
-    with pytest.raises(RsadaptError, match="in_chans=3"):
-        model(torch.zeros(1, 1, 32, 32), torch.zeros(1, 1, 32, 32))
-    with pytest.raises(RsadaptError, match="one shape"):
-        model(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 48))
-
-
-def shifted_pair(tile: np.ndarray, y0: int, x0: int, d: int, h: int = 64, w: int = 128):
-    """Left crop and a right crop with x_right = x_left − d, both z-scored with the left's statistics."""
-    left, right = tile[y0:y0 + h, x0:x0 + w], tile[y0:y0 + h, x0 - d:x0 - d + w]
-    mean, std = left.mean((0, 1)), left.std((0, 1)) + 1e-6
-    as_tensor = lambda a: torch.from_numpy(((a - mean) / std).transpose(2, 0, 1).copy()).float()
-    return as_tensor(left), as_tensor(right)
-
-
-def test_learns_a_known_negative_shift_on_real_texture(us3d_dir):
-    tifffile = pytest.importorskip("tifffile")
-    tile = tifffile.imread(sorted((us3d_dir / "left").glob("*.tif"))[0]).astype(np.float32)
-    # Primary pair: d = −5 (right(x + 5) = left(x)); a second crop at d = +3 rules out a constant output.
-    shifts = [-5, 3]
-    pairs = [shifted_pair(tile, 300, 300, -5), shifted_pair(tile, 600, 500, 3)]
-    left = torch.stack([p[0] for p in pairs])
-    right = torch.stack([p[1] for p in pairs])
-    target = torch.tensor(shifts, dtype=torch.float32).view(2, 1, 1, 1)
-    torch.manual_seed(0)
-    model = rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16))
-    weights = rsadapt.model_entry("hmsmnet_tiny").loss_weights
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for _ in range(200):
-        out = model(left, right)
-        loss = sum(wt * F.smooth_l1_loss(p.disparity, target.expand_as(p.disparity))
-                   for wt, p in zip(weights, out.multiscale))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    model.eval()
-    with torch.inference_mode():
-        pred = model(left, right).disparity
-    interior = (pred - target)[..., 8:-8, 16:-16].abs()
-    for i, d in enumerate(shifts):
-        assert interior[i].mean() < 1.0, (d, interior[i].mean().item())
-    assert pred[0, ..., 8:-8, 16:-16].median() < 0  # the negative pair really is predicted negative
-
-
 def test_trains_at_batch_one_on_a_small_crop_with_a_narrow_range():
     # the coarsest hourglass level would otherwise hold one value per channel: batch norm refuses it
     import torch
@@ -161,6 +87,7 @@ def test_trains_at_batch_one_on_a_small_crop_with_a_narrow_range():
     out = model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64))
     out.disparity.mean().backward()
     assert out.disparity.shape == (1, 1, 64, 64) and torch.isfinite(out.disparity).all()
+    assert [p.scale for p in out.multiscale] == [16, 8, 4, 1]
 
 
 def test_fused_inference_matches_reference_ops_and_follows_weight_changes():

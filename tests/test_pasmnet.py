@@ -1,4 +1,5 @@
-"""PASMNet plugin: reference layout, signed attention bands, outputs, sizes, bands, known shift."""
+"""PASMNet plugin: reference layout, signed attention bands, outputs, sizes, the validity fill. The contracts
+every network keeps (bad inputs, band adaptation, odd sizes, learning a known shift) are in test_models_registry."""
 from __future__ import annotations
 
 import json
@@ -7,19 +8,23 @@ from pathlib import Path
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 import rsadapt
-from rsadapt.errors import RsadaptError
-from rsadapt_pasmnet import LOSS_WEIGHTS
+from rsadapt_pasmnet import LOSS_WEIGHTS, VARIANTS
 from rsadapt_pasmnet.attention import band_mask, close_invalid, fill_invalid, stage_band
-from rsadapt_pasmnet.model import (PASMNet, adapt_input_conv, load_state_dict_adapting, pasmnet,
-                                   pasmnet_tiny)
+from rsadapt_pasmnet.model import PASMNet
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 REFERENCE = SHARED / "reference" / "pasmnet_state_dict_shapes.json"
-US3D_LEFT = SHARED / "data" / "us3d-jax" / "left"
 RANGE = (-12, 8)
+
+
+def pasmnet(**kwargs):
+    return rsadapt.create_model("pasmnet", **kwargs)
+
+
+def pasmnet_tiny(**kwargs):
+    return rsadapt.create_model("pasmnet_tiny", **kwargs)
 
 
 def _pair(h=64, w=128, c=3, seed=0):
@@ -47,16 +52,6 @@ def test_registry_lists_variants_with_loss_weights():
     assert entry.loss_weights == LOSS_WEIGHTS
     model = rsadapt.create_model("pasmnet_tiny", disp_range=RANGE, in_chans=1)
     assert model.disp_range == RANGE and model.in_chans == 1
-
-
-@pytest.mark.parametrize("bad", [(8, 8), (10, -2), (0.5, 4), "wide"])
-def test_bad_ranges_and_inputs_raise(bad):
-    with pytest.raises(RsadaptError, match="disp_range"):
-        pasmnet_tiny(disp_range=bad)
-    with pytest.raises(RsadaptError, match="in_chans"):
-        pasmnet_tiny(in_chans=0)
-    with pytest.raises(RsadaptError, match="3×H×W"):
-        pasmnet_tiny().eval()(torch.zeros(1, 1, 32, 32), torch.zeros(1, 1, 32, 32))
 
 
 def test_stage_band_definition():
@@ -129,33 +124,12 @@ def test_eval_fields_odd_size_and_unlimited_range():
         assert out.disparity.shape == (2, 1, 70, 130) and torch.isfinite(out.disparity).all()
         assert out.multiscale == [] and out.extras["confidence"].shape == (2, 1, 70, 130)
         assert out.disparity.min() >= RANGE[0] - 1e-3 and out.disparity.max() <= RANGE[1] + 1e-3
-        free = pasmnet_tiny(disp_range=None).eval()
+        free = PASMNet(disp_range=None, **VARIANTS["pasmnet_tiny"][1]).eval()  # an unlimited band
         assert free(left, right).disparity.shape == (2, 1, 70, 130)
     model.train()
     out = model(left, right)
     assert out.extras["padded_size"] == (80, 144)
     assert [tuple(p.disparity.shape[-2:]) for p in out.multiscale] == [(5, 9), (9, 17), (18, 33), (70, 130)]
-
-
-def test_one_band_model_from_three_band_weights():
-    torch.manual_seed(1)
-    rgb = pasmnet_tiny(disp_range=RANGE).eval()
-    for m in rgb.modules():  # non-trivial BN statistics so the comparison means something
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.uniform_(-0.1, 0.1)
-            m.running_var.uniform_(0.5, 1.5)
-    gray = pasmnet_tiny(disp_range=RANGE, in_chans=1).eval()
-    load_state_dict_adapting(gray, {"module." + k: v for k, v in rgb.state_dict().items()})
-    left, right = _pair(64, 64, c=1, seed=3)
-    with torch.inference_mode():
-        a = rgb(left.expand(-1, 3, -1, -1), right.expand(-1, 3, -1, -1)).disparity
-        b = gray(left, right).disparity
-    assert torch.allclose(a, b, atol=1e-4)
-    w = torch.randn(4, 3, 3, 3)
-    assert adapt_input_conv(w, 8).shape == (4, 8, 3, 3)
-    assert torch.allclose(adapt_input_conv(w, 6).sum(1), w.sum(1), atol=1e-5)  # equal bands: same response
-    with pytest.raises(RsadaptError, match="pasmnet"):
-        load_state_dict_adapting(gray, {"foo": w})
 
 
 def _naive_sweeps(disp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -208,50 +182,3 @@ def test_close_invalid_matches_definition():
     closed = close_invalid(invalid)
     assert torch.equal(closed[0, 0] > 0.5, _naive_closing(invalid[0, 0] > 0.5))
     assert closed.sum() > invalid.sum() and closed[0, 0, 3:9, 0:4].all()
-
-
-def _texture(h, w, margin):
-    files = sorted(US3D_LEFT.glob("*.tif")) if US3D_LEFT.exists() else []
-    if not files:
-        pytest.skip(f"shared US3D data not available: {US3D_LEFT}")
-    import tifffile
-
-    img = torch.from_numpy(tifffile.imread(files[0])[300:300 + h, 400:400 + w + margin].copy()).float()
-    img = img.permute(2, 0, 1).unsqueeze(0)
-    return (img - img.mean()) / img.std()
-
-
-@pytest.mark.slow
-def test_known_negative_shift_is_learned():
-    """right(x') = left(x' − d) with d = −4 (x_right = x_left − d): supervised training of the tiny
-    model on one real pair must reach < 1 px EPE, both from the attention (stage 3) and refined."""
-    torch.manual_seed(0)
-    d, h, w = -4, 64, 128
-    tile = _texture(h, w, 8)
-    left = tile[..., 8:8 + w]
-    right = tile[..., 8 + d:8 + d + w]                          # right[x'] = tile[8 + x' + d]
-    model = pasmnet_tiny(disp_range=(-12, 12))
-    steps = 250
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=steps, pct_start=0.1)
-    interior = torch.zeros(1, 1, h, w, dtype=torch.bool)
-    interior[..., 8:-8, 8:-8] = True
-    model.train()
-    for _ in range(steps):
-        out = model(left, right)
-        loss = 0.0
-        for weight, pred in zip(LOSS_WEIGHTS, out.multiscale):
-            mask = F.interpolate(interior.float(), size=pred.disparity.shape[-2:], mode="nearest") > 0
-            loss = loss + weight * F.smooth_l1_loss(pred.disparity[mask], torch.full_like(pred.disparity[mask], d))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        schedule.step()
-    model.eval()
-    with torch.inference_mode():
-        final = model(left, right).disparity
-        stage3 = model.train()(left, right).multiscale[2].disparity
-    quarter = F.interpolate(interior.float(), size=stage3.shape[-2:], mode="nearest") > 0
-    epe_final = (final[interior] - d).abs().mean().item()
-    epe_attention = (stage3[quarter] - d).abs().mean().item()
-    assert epe_final < 1.0 and epe_attention < 1.0, (epe_final, epe_attention)

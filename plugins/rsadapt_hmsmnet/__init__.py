@@ -1,24 +1,27 @@
 """rsadapt plugin: HMSMNet (He et al., 2022), a signed-range multi-scale satellite stereo network."""
 from rsadapt import Capabilities, hookimpl
+from rsadapt.nn import InputConv
 
 __version__ = "0.1.0"
 
 # Outputs [1/16, 1/8, 1/4, refined]; the authors weight them 0.5, 0.7, 1.0, 0.6.
 LOSS_WEIGHTS = (0.5, 0.7, 1.0, 0.6)
 # Ranges are rounded outward to multiples of 16 (one candidate at the coarsest scale);
-# [-64, 64) covers the US3D / GaoFen-7 tiles with margin.
+# [-64, 64) covers the US3D / GaoFen-7 tiles with margin. Two convs see the bands: the feature
+# stem, and the refinement's, which reads [disparity | left bands | x-gradients | y-gradients].
 CAPABILITIES = Capabilities(signed_range=True, divisor=16, range_divisor=16, band_counts=None,
-                            default_range=(-64, 64))
+                            default_range=(-64, 64),
+                            first_conv=("features.conv1.0.weight", InputConv("refine.convs.0.0.weight", lead=1, groups=3)))
 
-_VARIANTS = {
-    "hmsmnet": "HMSMNet, faithful (1.31 M params for RGB)",
-    "hmsmnet_lite": "HMSMNet at half width (~0.33 M), trainable on 2 CPU cores",
-    "hmsmnet_tiny": "HMSMNet, tiny (tests)",
+VARIANTS = {
+    "hmsmnet": ("HMSMNet, faithful (1.31 M params for RGB)", {}),
+    "hmsmnet_lite": ("HMSMNet at half width (~0.33 M), trainable on 2 CPU cores",
+                     {"width": 8, "hourglass_width": 8, "refine_width": 16}),
+    "hmsmnet_tiny": ("HMSMNet, tiny (tests)", {"width": 4, "hourglass_width": 4, "refine_width": 8}),
 }
 
 
 @hookimpl
 def rsadapt_register_models(registry):
-    for name, description in _VARIANTS.items():
-        registry.register(name, f"rsadapt_hmsmnet.model:{name}", capabilities=CAPABILITIES,
-                          description=description, family="hmsmnet", loss_weights=LOSS_WEIGHTS)
+    registry.register_variants("rsadapt_hmsmnet.model:HMSMNet", VARIANTS, capabilities=CAPABILITIES,
+                               loss_weights=LOSS_WEIGHTS)

@@ -5,7 +5,6 @@ Written from the paper's architecture facts; channel layout is PyTorch's B×C×D
 """
 from __future__ import annotations
 
-import math
 
 import torch
 import torch.nn.functional as F
@@ -268,16 +267,3 @@ class Refinement(nn.Module):
         up = F.interpolate(disparity, size=left.shape[-2:], mode="bilinear", align_corners=False)
         gx, gy = central_gradients(left)
         return up + self.out(self.convs(torch.cat([up, left, gx, gy], dim=1)))
-
-
-def adapt_input_conv(weight: torch.Tensor, in_chans: int) -> torch.Tensor:
-    """Convert a first-conv weight O×C×k×k to ``in_chans`` inputs: 3 → 1 sums the bands (a gray
-    image then gives the same response as equal RGB bands); otherwise bands are cycled and rescaled
-    by C / in_chans so the summed response keeps its magnitude."""
-    src = weight.shape[1]
-    if src == in_chans:
-        return weight
-    if in_chans == 1:
-        return weight.sum(dim=1, keepdim=True)
-    reps = math.ceil(in_chans / src)
-    return weight.repeat(1, reps, 1, 1)[:, :in_chans] * (src / in_chans)

@@ -8,8 +8,10 @@ band [dmin, dmax) (see ``attention.py`` for the exact per-stage band); the dispa
 expected x − x' of the finest (1/4) left attention, invalid pixels filled from their neighbours; and
 an hourglass refinement to full resolution fusing (1 − conf)·initial + conf·refined.
 
-Inputs are normalised B×C×H×W tensors of any size; they are padded (replicate, bottom/right) to a
-multiple of 16 and the outputs cropped back.
+Inputs are normalised B×C×H×W tensors of any size (rsadapt checks the pair before ``forward`` runs);
+they are padded (replicate, bottom/right) to a multiple of 16 and the outputs cropped back. The variants
+are settings of :class:`PASMNet` registered in the package's ``__init__``; weights for another band count
+are refitted on load at the declared ``CAPABILITIES.first_conv``.
 
 Train-mode ``StereoOutput``:
 
@@ -46,35 +48,26 @@ omitted (see ``attention``); inputs of any size are padded to 16 (the original n
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from rsadapt import ScalePrediction, StereoOutput
 from rsadapt.errors import RsadaptError
+from rsadapt.nn import crop_to, pad_to_divisor
+from rsadapt.nn import check_disp_range as _check_range
 
+from . import CAPABILITIES
 from .attention import stage_band, stage_outputs
 from .blocks import CascadedPAM, Hourglass, Refinement
 
-DIVISOR = 16
+DIVISOR = CAPABILITIES.divisor
 STAGE_SCALES = (16, 8, 4)
 DEFAULT_CHANNELS = (32, 64, 96, 128, 160)
 
 
 def check_disp_range(disp_range) -> tuple[int, int] | None:
-    if disp_range is None:
-        return None
-    try:
-        dmin, dmax = (float(v) for v in disp_range)
-    except (TypeError, ValueError):
-        raise RsadaptError(f"pasmnet: disp_range must be (dmin, dmax) or None, got {disp_range!r}") from None
-    if not (dmin.is_integer() and dmax.is_integer()):
-        raise RsadaptError(f"pasmnet: disp_range bounds must be whole pixels, got {disp_range!r}")
-    if dmin >= dmax:
-        raise RsadaptError(f"pasmnet: disp_range must have dmin < dmax (half-open [dmin, dmax)), got {disp_range!r}")
-    return int(dmin), int(dmax)
+    """``None`` (an unlimited band, the original's ``max_disp=0``) or a whole-pixel ``(dmin, dmax)``."""
+    return None if disp_range is None else _check_range(disp_range, "pasmnet: disp_range")
 
 
 class PASMNet(nn.Module):
@@ -83,8 +76,6 @@ class PASMNet(nn.Module):
     def __init__(self, disp_range=None, in_chans: int = 3, channels: tuple[int, ...] = DEFAULT_CHANNELS,
                  valid_closing: bool = True) -> None:
         super().__init__()
-        if not isinstance(in_chans, int) or isinstance(in_chans, bool) or in_chans < 1:
-            raise RsadaptError(f"pasmnet: in_chans must be a positive integer, got {in_chans!r}")
         channels = tuple(int(c) for c in channels)
         if len(channels) != 5 or min(channels) < 2:
             raise RsadaptError(f"pasmnet: channels must be 5 widths ≥ 2 (1/2 … 1/32), got {channels!r}")
@@ -93,7 +84,6 @@ class PASMNet(nn.Module):
         self.disp_range = check_disp_range(disp_range)
         self.valid_closing = valid_closing
         self.in_chans = in_chans
-        self.first_conv = FIRST_CONV_KEY  # the one weight `rsadapt convert` may refit to another band count
         self.channels = channels
         c0, c1, c2, c3, c4 = channels
         self.hourglass = Hourglass(channels, in_chans)
@@ -113,15 +103,10 @@ class PASMNet(nn.Module):
         return [s1, s2, s3], e1[: left.shape[0]]
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
-        if left.dim() != 4 or left.shape != right.shape or left.shape[1] != self.in_chans:
-            raise RsadaptError(f"pasmnet: expected left/right B×{self.in_chans}×H×W of equal shape, "
-                               f"got {tuple(left.shape)} and {tuple(right.shape)}")
         h, w = left.shape[-2:]
         left = left.contiguous(memory_format=torch.channels_last)
         right = right.contiguous(memory_format=torch.channels_last)
-        pad = (0, (-w) % DIVISOR, 0, (-h) % DIVISOR)
-        if any(pad):
-            left, right = F.pad(left, pad, mode="replicate"), F.pad(right, pad, mode="replicate")
+        left, right = pad_to_divisor(left, right, DIVISOR)
         features, fea_refine = self._features(left, right)
         costs = self.cas_pam(features)
         bands = [stage_band(self.disp_range, s) for s in STAGE_SCALES]
@@ -132,10 +117,10 @@ class PASMNet(nn.Module):
         else:
             disp_quarter = stage_outputs(costs[-1], bands[-1], full=False, closing=self.valid_closing)
         disp, confidence = self.refine(fea_refine, disp_quarter, self.disp_range)
-        disp, confidence = disp[..., :h, :w], confidence[..., :h, :w]
+        disp, confidence = crop_to(disp, h, w), crop_to(confidence, h, w)
         if not train:
             return StereoOutput(disp, [], {"confidence": confidence})
-        multiscale = [ScalePrediction(_crop(st[0], h, w, s) * s, s, f"stage{i + 1}")
+        multiscale = [ScalePrediction(crop_to(st[0], h, w, s) * s, s, f"stage{i + 1}")
                       for i, (st, s) in enumerate(zip(stages, STAGE_SCALES))]
         multiscale.append(ScalePrediction(disp, 1, "final"))
         extras = {"att": [st[1] for st in stages], "att_cycle": [st[2] for st in stages],
@@ -148,61 +133,3 @@ def _contiguous_state_dict(module, state_dict, prefix, local_metadata) -> None:
     for key, value in state_dict.items():
         if not value.is_contiguous():
             state_dict[key] = value.contiguous()
-
-
-def _crop(x: torch.Tensor, h: int, w: int, scale: int) -> torch.Tensor:
-    """Crop a 1/scale map of the padded input to ceil(H/scale)×ceil(W/scale)."""
-    return x[..., : -(-h // scale), : -(-w // scale)]
-
-
-def adapt_input_conv(weight: torch.Tensor, in_chans: int) -> torch.Tensor:
-    """Turn a first-conv weight O×I×k×k into O×in_chans×k×k: summed over bands for one band (a gray
-    image equal to every band of an RGB one gives the same response); otherwise tiled and rescaled by
-    I/in_chans (as timm's ``adapt_input_conv``), which preserves the response to equal bands exactly
-    when in_chans is a multiple of I and approximately otherwise."""
-    cout, cin, kh, kw = weight.shape
-    if in_chans == cin:
-        return weight
-    if in_chans == 1:
-        return weight.sum(1, keepdim=True)
-    reps = -(-in_chans // cin)
-    return weight.repeat(1, reps, 1, 1)[:, :in_chans] * (cin / in_chans)
-
-
-FIRST_CONV_KEY = "hourglass.E0.body.0.0.weight"
-
-
-def load_state_dict_adapting(model: PASMNet, state_dict: Mapping[str, torch.Tensor], strict: bool = True):
-    """Load a (possibly authors') state_dict: drops DataParallel ``module.`` prefixes and adapts the
-    first conv to ``model.in_chans`` (e.g. 3-band weights into a 1-band model)."""
-    sd = {k[7:] if k.startswith("module.") else k: v for k, v in state_dict.items()}
-    if FIRST_CONV_KEY not in sd:
-        raise RsadaptError(f"pasmnet: state_dict has no {FIRST_CONV_KEY!r}; not a PASMNet checkpoint")
-    sd[FIRST_CONV_KEY] = adapt_input_conv(sd[FIRST_CONV_KEY], model.in_chans)
-    try:
-        return model.load_state_dict(sd, strict=strict)
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()
-        raise RsadaptError(f"pasmnet: state_dict does not match: {' '.join(first[:2])[:300]}") from None
-
-
-def _create(disp_range, in_chans, channels, **kwargs) -> PASMNet:
-    valid_closing = kwargs.pop("valid_closing", True)
-    if kwargs:
-        raise RsadaptError(f"pasmnet: unknown argument(s) {', '.join(sorted(kwargs))}; known: channels, valid_closing")
-    return PASMNet(disp_range=disp_range, in_chans=in_chans, channels=channels, valid_closing=valid_closing)
-
-
-def pasmnet(disp_range=None, in_chans: int = 3, **kwargs) -> PASMNet:
-    """PASMNet at the authors' width (7,818,432 parameters for 3 bands)."""
-    return _create(disp_range, in_chans, kwargs.pop("channels", DEFAULT_CHANNELS), **kwargs)
-
-
-def pasmnet_lite(disp_range=None, in_chans: int = 3, **kwargs) -> PASMNet:
-    """PASMNet at ¼ width (8/16/24/32/40 ch), trainable on 2 CPU cores."""
-    return _create(disp_range, in_chans, kwargs.pop("channels", (8, 16, 24, 32, 40)), **kwargs)
-
-
-def pasmnet_tiny(disp_range=None, in_chans: int = 3, **kwargs) -> PASMNet:
-    """Tiny PASMNet for tests (4/8/8/16/16 ch)."""
-    return _create(disp_range, in_chans, kwargs.pop("channels", (4, 8, 8, 16, 16)), **kwargs)

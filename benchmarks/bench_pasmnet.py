@@ -1,4 +1,4 @@
-"""Eval timings of the PASMNet variants: ``python -m rsadapt_pasmnet.bench [--threads 2]``.
+"""Eval timings of the PASMNet variants: ``python benchmarks/bench_pasmnet.py [--threads 2]``.
 
 Prints, per variant and size, the fastest of ``--repeat`` timed forward passes (after one warm-up;
 the least disturbed by other processes on a shared machine) under ``torch.inference_mode`` with
@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from .model import pasmnet, pasmnet_lite, pasmnet_tiny
+import rsadapt
 
 
 def time_forward(model, size: int, repeat: int) -> tuple[float, float]:
@@ -48,11 +48,10 @@ def main(argv=None) -> None:
     parser.add_argument("--variants", nargs="+", default=["pasmnet", "pasmnet_lite", "pasmnet_tiny"])
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    factories = {"pasmnet": pasmnet, "pasmnet_lite": pasmnet_lite, "pasmnet_tiny": pasmnet_tiny}
     print(f"threads={args.threads}  torch {torch.__version__}")
     print(f"{'variant':14s} {'params':>10s} " + " ".join(f"{s}² wall / cpu [s]".rjust(21) for s in args.sizes))
     for name in args.variants:
-        model = factories[name](disp_range=(-64, 64)).eval()
+        model = rsadapt.create_model(name, disp_range=(-64, 64)).eval()
         n = sum(p.numel() for p in model.parameters())
         rows = [(name, model)] + ([(name + "[nchw]", contiguous_layout(model))] if args.compare_layout else [])
         for label, net in rows:

@@ -15,12 +15,17 @@ import numpy as np
 from .errors import RsadaptError
 
 
-def to_gray_u8(image: np.ndarray, bit_depth: int = 8) -> np.ndarray:
-    """H×W×C (any dtype) → H×W uint8 gray, scaled by the bit depth (RGB → luma, else the band mean)."""
-    arr = np.asarray(image, np.float32)
+def to_gray_u8(image: np.ndarray, bit_depth: int | None = 8) -> np.ndarray:
+    """H×W×C (any dtype) → H×W uint8 gray (RGB → luma, else the band mean), scaled by the bit depth, or
+    with ``bit_depth=None`` by the image's own 0.5–99.5 % range (values already normalised, e.g. z-scores)."""
+    arr = np.nan_to_num(np.asarray(image, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     if arr.ndim == 2:
         arr = arr[..., None]
-    arr = np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0) * (255.0 / float(2 ** bit_depth - 1))
+    if bit_depth is None:
+        lo, hi = np.percentile(arr, (0.5, 99.5)) if arr.size else (0.0, 1.0)
+        arr = ((arr - np.float32(lo)) * np.float32(255.0 / max(float(hi - lo), 1e-6))).astype(np.float32)
+    else:
+        arr = arr * (255.0 / float(2 ** bit_depth - 1))
     arr = np.clip(arr, 0, 255)
     gray = cv2.cvtColor(arr, cv2.COLOR_RGB2GRAY) if arr.shape[2] == 3 else arr.mean(axis=2)
     return np.rint(gray).astype(np.uint8)
@@ -113,7 +118,7 @@ def census(gray: np.ndarray, radius: int = 3) -> np.ndarray:
 
 
 def vertical_offset(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, search: float = 2.0,
-                    step: float = 0.25, bit_depth: int = 8, radius: int = 3,
+                    step: float = 0.25, bit_depth: int | None = 8, radius: int = 3,
                     max_size: int | None = None, offsets=None) -> tuple[float, dict[float, float]]:
     """The vertical shift dy (rows; the right image's content sits dy rows lower) that minimises the mean
     census Hamming distance between the left image and the right image sampled at (x − d, y + dy) under
@@ -147,7 +152,7 @@ def vertical_offset(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, 
 
 
 def estimate_vertical_offset(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, search: float = 3.0,
-                             bit_depth: int = 8, max_size: int | None = 512) -> float:
+                             bit_depth: int | None = 8, max_size: int | None = 512) -> float:
     """Coarse (0.5 row) then fine (0.125 row) search of :func:`vertical_offset`."""
     coarse, _ = vertical_offset(left, right, disparity, search=search, step=0.5, bit_depth=bit_depth,
                                 max_size=max_size)

@@ -39,7 +39,7 @@ def _right(model, left: torch.Tensor, right: torch.Tensor, vflip: bool) -> torch
     return d
 
 
-def align_right(model, left: torch.Tensor, right: torch.Tensor, bit_depth: int = 8,
+def align_right(model, left: torch.Tensor, right: torch.Tensor, bit_depth: int | None = 8,
                 min_shift: float = 0.25) -> tuple[torch.Tensor, list[float]]:
     """Label-free correction of a residual vertical parallax: predict, find the vertical shift of the
     right view that best matches the left under that prediction (census), move the right view back.
@@ -61,8 +61,9 @@ def align_right(model, left: torch.Tensor, right: torch.Tensor, bit_depth: int =
     return torch.stack(out).to(right.device, right.dtype), shifts
 
 
-def predict_with_tta(model, left: torch.Tensor, right: torch.Tensor, steps=(), bit_depth: int = 8) -> torch.Tensor:
-    """B×1×H×W left disparity of ``model`` with the given steps ("valign", "vflip", "lrfill")."""
+def predict_with_tta(model, left: torch.Tensor, right: torch.Tensor, steps=(), bit_depth: int | None = 8) -> torch.Tensor:
+    """B×1×H×W left disparity of ``model`` with the given steps ("valign", "vflip", "lrfill"); ``bit_depth``
+    scales the images for valign's census (``None``: each image's own range, for inputs already normalised)."""
     steps = tuple(steps)
     if "valign" in steps:
         right, _ = align_right(model, left, right, bit_depth)

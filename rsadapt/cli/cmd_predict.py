@@ -44,6 +44,8 @@ def register(sub) -> None:
     p.add_argument("--blend", choices=("linear", "cosine"), default="linear", help="ramp of the blending weights")
     p.add_argument("--nodata", type=float, default=None, help="input nodata value (default: GDAL_NODATA tag; "
                    "all-zero pixels are always nodata)")
+    p.add_argument("--tta", metavar="STEPS", help="test-time steps per tile, comma list of valign (label-free vertical "
+                   "re-alignment: each tile's own offset), vflip, lrfill (see rsadapt eval --tta)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, progress lines or summary")
     p.set_defaults(func=run)
 
@@ -86,6 +88,9 @@ def _check_arguments(args) -> None:
                 raise RsadaptError(f"{flag} needs an output path with --out (e.g. {flag} X.tif)")
         if args.right_view:
             raise RsadaptError("--right-view goes with --out-dir; with --out use --right-out DR.tif")
+    from ..tta import parse_steps
+
+    args.tta = parse_steps(args.tta)  # a bad step fails before any work
     if not (args.lr_threshold >= 0):
         raise RsadaptError(f"--lr-threshold must be a number of pixels >= 0, got {args.lr_threshold}")
     check_tile_arguments(args.tile, args.overlap)
@@ -123,7 +128,7 @@ def run(args) -> int:
                                confidence_out=args.confidence or None, validity_out=args.validity or None,
                                tile=args.tile, overlap=overlap, ramp=args.blend, device=args.device,
                                progress=False if args.quiet else None, nodata=args.nodata,
-                               lr_threshold=args.lr_threshold)
+                               lr_threshold=args.lr_threshold, tta=args.tta)
         print(json.dumps(result))
         return 0
     return _run_shared(args, jobs, in_chans)
@@ -151,7 +156,7 @@ def _run_shared(args, jobs, in_chans) -> int:
                               in_chans=in_chans, device=device)
         overlap = auto_overlap(model, args.tile, warn=ctx.is_main) if args.overlap == "auto" else args.overlap
         settings = RunSettings(tile=args.tile, overlap=overlap, ramp=args.blend, nodata=args.nodata,
-                               lr_threshold=args.lr_threshold, device=device, progress=not args.quiet)
+                               lr_threshold=args.lr_threshold, device=device, progress=not args.quiet, tta=args.tta)
         config = config_key(model, **settings.ledger_settings(), **_products(args))
         if jobs is not None:
             summary = run_batch(model, jobs, args.out_dir, settings, ctx, config)

@@ -113,12 +113,10 @@ class Evaluator:
                     out = self.model(*pair)
                 disp = out.disparity[0, 0].float().cpu().numpy()
         else:
-            if self.tta:
-                raise RsadaptError(f"--tta needs images that run whole (≤ {self.max_whole_pixels} pixels); "
-                                   f"this one is {w}x{h}")
             from ..predict import TiledPredictor
 
-            tiler = TiledPredictor(self.model, tile=self.tile, overlap=self.overlap, device=self.device, progress=False)
+            tiler = TiledPredictor(self.model, tile=self.tile, overlap=self.overlap, device=self.device, progress=False,
+                                   tta=self.tta)
             disp, _ = tiler.predict_arrays(left.numpy().transpose(1, 2, 0), right.numpy().transpose(1, 2, 0),
                                            nodata=nodata)
         if bad_left is not None and bad_left.any():

@@ -103,18 +103,15 @@ def predict_views(net, left: np.ndarray, right: np.ndarray, *, device, steps=(),
                   nodata: float | None = None, tile: int | None = None, overlap: int | None = None,
                   max_whole_pixels: int = DEFAULT_MAX_WHOLE_PIXELS, bit_depth: int = 8) -> dict[str, np.ndarray]:
     """``{"left", ["right", "confidence"]}`` H×W float32 maps of an H×W×C float32 pair (NaN / Inf pixels
-    zeroed: they are nodata); whole when small enough, else tiled (test-time steps only whole)."""
+    zeroed: they are nodata); whole when small enough, else tiled (test-time steps then run per tile)."""
     import torch
 
     h, w = left.shape[:2]
     left = np.where(np.all(np.isfinite(left), axis=-1, keepdims=True), left, 0).astype(np.float32)
     right = np.where(np.all(np.isfinite(right), axis=-1, keepdims=True), right, 0).astype(np.float32)
     if h * w > max_whole_pixels:
-        if steps:
-            raise RsadaptError(f"rsadapt.predict: tta needs images that run whole (≤ {max_whole_pixels} pixels, "
-                               f"max_whole_pixels); this one is {w}x{h}")
         tiler = TiledPredictor(net, tile=tile or DEFAULT_TILE, overlap=DEFAULT_OVERLAP if overlap is None else overlap,
-                               device=device, progress=False)
+                               device=device, progress=False, tta=steps)
         return tiler.predict_views(left, right, want_right=want_lr, want_confidence=want_lr, nodata=nodata)
     check_cost_volume(net, h, w, device, what="image")
     lt = torch.from_numpy(left.transpose(2, 0, 1).copy())[None].to(device)
@@ -146,8 +143,8 @@ def predict(model, left, right, *, tta=None, tile: int | None = None, overlap: i
       state as given).
     - ``left``, ``right``: H×W or H×W×C numpy arrays of one shape, raw band values, any real dtype, or
       paths of image files (their nodata tag is used); the band count must be the model's.
-    - ``tta``: ``None`` or test-time steps, ``"valign,vflip,lrfill"`` or a list of them (pairs that run
-      whole only).
+    - ``tta``: ``None`` or test-time steps, ``"valign,vflip,lrfill"`` or a list of them (per tile on tiled
+      pairs: valign then finds each tile's own vertical offset).
     - ``tile`` / ``overlap``: tiling of pairs above ``max_whole_pixels`` (defaults 1024 / 128 px).
     - ``nodata``: input value marking missing pixels (besides all-zero and NaN / Inf ones).
     - ``confidence``: also the confidence map and the validity bitmask of the left-right check (the right

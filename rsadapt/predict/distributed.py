@@ -52,14 +52,15 @@ class RunSettings:
     lr_threshold: float = 1.0
     device: Any = None
     progress: bool = True  # rank 0's progress lines and summary on stderr
+    tta: tuple[str, ...] = ()  # test-time steps per tile (rsadapt.tta)
 
     def scene_kwargs(self) -> dict[str, Any]:
         return dict(tile=self.tile, overlap=self.overlap, ramp=self.ramp, device=self.device, nodata=self.nodata,
-                    lr_threshold=self.lr_threshold)
+                    lr_threshold=self.lr_threshold, tta=self.tta)
 
     def ledger_settings(self) -> dict[str, Any]:
         return dict(tile=self.tile, overlap=self.overlap, ramp=self.ramp, nodata=self.nodata,
-                    lr_threshold=self.lr_threshold)
+                    lr_threshold=self.lr_threshold, **({"tta": ",".join(self.tta)} if self.tta else {}))
 
 
 def process_group(device):
@@ -308,7 +309,7 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
     out_dir = Path(out_dir)
     ledger = Ledger(out_dir, ctx.rank)
     tiler = TiledPredictor(model, tile=settings.tile, overlap=settings.overlap, ramp=settings.ramp,
-                           device=settings.device, progress=False)
+                           device=settings.device, progress=False, tta=settings.tta)
     start = time.perf_counter()
     parts = out_dir / PARTS_DIR / job.name
     merge_item = f"{job.name}#merge"

@@ -288,14 +288,15 @@ def product_spec(model, outputs: SceneOutputs, left_nodata, right_nodata, lr_thr
 def predict_scene(model, left_path, right_path, out_path, *, right_out=None, confidence_out=None, validity_out=None,
                   tile: int = DEFAULT_TILE, overlap: int = DEFAULT_OVERLAP, ramp: str = "linear", device=None,
                   progress: bool | None = None, nodata: float | None = None,
-                  lr_threshold: float = 1.0) -> dict[str, Any]:
+                  lr_threshold: float = 1.0, tta=()) -> dict[str, Any]:
     """Predict the left disparity of a scene into a float32 GeoTIFF; with ``right_out`` also the right
     view, with ``confidence_out`` / ``validity_out`` the confidence map and validity bitmask
     (:mod:`rsadapt.predict.confidence`; they need the right view, predicted for them).
 
     The outputs carry the left image's georeference tags (the right output the right image's), have
     nodata −999 wherever the view holds no data (all bands 0, or ``nodata`` / the file's GDAL_NODATA),
-    and are computed tile by tile with bounded memory. Returns a summary (size, tiles, seconds, Mpx/s).
+    and are computed tile by tile with bounded memory; ``tta``: test-time steps per tile (:mod:`rsadapt.tta`,
+    the left view). Returns a summary (size, tiles, seconds, Mpx/s).
     """
     from ..io import open_raster
 
@@ -304,7 +305,7 @@ def predict_scene(model, left_path, right_path, out_path, *, right_out=None, con
                                              for p in (right_out, confidence_out, validity_out)))
     check_scene_outputs(left_path, right_path, outputs)
     left_nodata, right_nodata = input_nodata(left_path, nodata), input_nodata(right_path, nodata)
-    tiler = TiledPredictor(model, tile=tile, overlap=overlap, ramp=ramp, device=device, progress=progress)
+    tiler = TiledPredictor(model, tile=tile, overlap=overlap, ramp=ramp, device=device, progress=progress, tta=tta)
     spec = product_spec(model, outputs, left_nodata, right_nodata, lr_threshold)
     start = time.perf_counter()
     with open_raster(left_path) as left, open_raster(right_path) as right:

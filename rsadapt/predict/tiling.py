@@ -210,7 +210,8 @@ class TiledPredictor:
     """
 
     def __init__(self, model, *, tile: int = DEFAULT_TILE, overlap: int = DEFAULT_OVERLAP, ramp: str = "linear",
-                 device: str | torch.device | None = None, align: int | None = None, progress: bool | None = None):
+                 device: str | torch.device | None = None, align: int | None = None, progress: bool | None = None,
+                 tta=()):
         if ramp not in RAMPS:
             raise RsadaptError(f"blend ramp {ramp!r} not one of {', '.join(RAMPS)}")
         self.model = model
@@ -221,6 +222,12 @@ class TiledPredictor:
         if not 0 <= self.overlap < self.tile:
             raise RsadaptError(f"--overlap {overlap} must be smaller than --tile {tile}")
         self.ramp = ramp
+        # test-time steps (rsadapt.tta) per tile: valign finds each tile's own vertical offset, which on a
+        # large scene varies from tile to tile; the census runs on each tile's own range (the tiles may be
+        # z-scored by the scene statistics already)
+        from ..tta import parse_steps
+
+        self.tta = parse_steps(",".join(tta) if isinstance(tta, (list, tuple)) else tta)
         self.device = torch.device(device) if device is not None else next(
             (p.device for p in model.parameters()), torch.device("cpu"))
         self.progress = progress
@@ -245,13 +252,18 @@ class TiledPredictor:
         lt = torch.from_numpy(np.ascontiguousarray(left.transpose(2, 0, 1)))[None].to(self.device, torch.float32)
         rt = torch.from_numpy(np.ascontiguousarray(right.transpose(2, 0, 1)))[None].to(self.device, torch.float32)
         views = {}
+        if self.tta:
+            from ..tta import predict_with_tta
+
+            views["left"] = predict_with_tta(self.model, lt, rt, self.tta, bit_depth=None)[0, 0].float().cpu().numpy()
         with torch.inference_mode():
-            out = self.model(lt, rt)
-            views["left"] = out.disparity[0, 0].float().cpu().numpy()
-            if want_confidence:
-                conf = network_confidence(out, *views["left"].shape)
-                if conf is not None:
-                    views["confidence"] = conf
+            if not self.tta or want_confidence:
+                out = self.model(lt, rt)
+                views.setdefault("left", out.disparity[0, 0].float().cpu().numpy())
+                if want_confidence:
+                    conf = network_confidence(out, *views["left"].shape)
+                    if conf is not None:
+                        views["confidence"] = conf
             if want_right:
                 views["right"] = self.model.predict_right(lt, rt).disparity[0, 0].float().cpu().numpy()
         return views

@@ -11,7 +11,7 @@ from .pfm import read_pfm, write_pfm
 from .png import read_kitti_png, write_kitti_png, write_png
 from .preview import colorize, save_disparity_png
 from .raster import Raster, open_raster
-from .readers import image_info, read_disparity, read_image, read_numpy
+from .formats import image_info, read_disparity, read_image, read_numpy
 from .tiff import (GEO_TAGS, ImageInfo, georef_extratags, read_georef, read_tiff, write_disparity_tiff,
                    write_tiff)
 

@@ -16,7 +16,7 @@ import tifffile
 
 from ..errors import RsadaptError
 from ._common import GDAL_SUFFIXES, TIFF_SUFFIXES, existing_file, suffix_of
-from .readers import read_image
+from .formats import read_image
 from .tiff import (_one_line, check_engine, check_tiff_sizes, gdal_decodes, gdal_series_layout, hwc_order,
                    tifffile_messages, to_hwc)
 

@@ -1,4 +1,5 @@
-"""Format dispatch by extension: images as H×W×C, disparities as float32 H×W with NaN where invalid."""
+"""Reading any supported file, the format chosen by its suffix (tiff.py, png.py, pfm.py, gdal.py hold the
+formats): images as H×W×C, disparities as float32 H×W with NaN where invalid."""
 from __future__ import annotations
 
 import math

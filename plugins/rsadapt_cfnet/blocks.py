@@ -88,8 +88,9 @@ def mish(x: torch.Tensor, inplace: bool = False, add: torch.Tensor | None = None
     """Mish, x·tanh(softplus(x)), of ``x`` (+ ``add`` when given: the residual sum is formed inside
     the same passes). Without autograd it is computed as x − 2x / ((1 + eˣ)² + 1): one exponential
     and three cheap passes, about twice as fast as ``F.mish`` on CPU (its log1p and tanh dominate
-    these cost volumes), equal to it within 2e-6 absolute; eˣ overflowing gives x exactly. The passes
-    run over cache-sized chunks, with one small scratch buffer instead of a full-size temporary.
+    these cost volumes), equal to it within 2e-6 absolute; eˣ overflowing gives x exactly. With one
+    thread the passes run over cache-sized chunks, with one small scratch buffer instead of a
+    full-size temporary (about 1.4× faster; the same numbers).
     ``inplace`` (and ``add``) overwrite ``x``."""
     if torch.is_grad_enabled() and (x.requires_grad or (add is not None and add.requires_grad)):
         if add is not None:
@@ -98,7 +99,10 @@ def mish(x: torch.Tensor, inplace: bool = False, add: torch.Tensor | None = None
     out = x if inplace or add is not None else torch.empty_like(x)
     flat_x, flat_out = _flat(x), _flat(out)
     flat_add = None if add is None else _flat(add) if add.stride() == x.stride() else None
-    if flat_x is None or out.stride() != x.stride() or (add is not None and flat_add is None):
+    if (torch.get_num_threads() > 1 or flat_x is None or out.stride() != x.stride()
+            or (add is not None and flat_add is None)):
+        # several threads: whole-tensor passes (each small chunk pass would be a parallel region whose
+        # join costs more than the cache saves, and a thread descheduled on a busy machine stalls it)
         if add is not None:
             x = x.add_(add)
         t = torch.exp(x)

@@ -23,6 +23,7 @@ and onnxruntime then refuses any other size with an "invalid dimensions" error.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import time
@@ -131,8 +132,13 @@ TRANSLATIONS = {torch.ops.aten.cummax.default: _onnx_cummax, torch.ops.aten.cumm
 
 @contextlib.contextmanager
 def _tracing_backend():
-    """oneDNN off while tracing: its convolution has no fake-tensor (meta) kernel (CFNet's 3-D convs)."""
-    with torch.backends.mkldnn.flags(enabled=False):
+    """oneDNN off while tracing: its convolutions have no fake-tensor (meta) kernel, and the networks'
+    CPU fast paths call them directly when ``torch.backends.mkldnn.is_available()`` — so that reports
+    False too for the duration, and the networks take their portable path (plain ``F.conv*``)."""
+    from unittest import mock
+
+    with torch.backends.mkldnn.flags(enabled=False), \
+            mock.patch.object(torch.backends.mkldnn, "is_available", lambda: False):
         yield
 
 
@@ -158,21 +164,29 @@ def _to_onnx(graph: ExportGraph, inputs, dynamic: bool):
     if dynamic:
         height, width = torch.export.Dim("height", min=8), torch.export.Dim("width", min=8)
         shapes = ({2: height, 3: width}, {2: height, 3: width})
-    with _tracing_backend(), torch.no_grad():
+    # Traced with autograd on: the networks' CPU inference fast paths (oneDNN kernels called directly,
+    # BN folded into cached weights) are taken only without autograd and cannot be traced.
+    # The exporter prints its progress to stdout even with verbose=False: kept off the CLI's JSON line.
+    with _tracing_backend(), torch.enable_grad(), contextlib.redirect_stdout(io.StringIO()):
         return torch.onnx.export(graph, inputs, dynamo=True, input_names=list(INPUT_NAMES),
                                  output_names=list(OUTPUT_NAMES), opset_version=OPSET, dynamic_shapes=shapes,
                                  custom_translation_table=TRANSLATIONS, external_data=False, optimize=True,
                                  verbose=False, report=False)
 
 
-# Families whose Python code pins the input size (found with `rsadapt export --dynamic`; docs/cli.md):
-# the automatic mode exports them at the fixed size straight away instead of spending a failed trace.
+# Families whose Python code pins the input size (each found with `rsadapt export --dynamic` and
+# TORCH_LOGS=+dynamic; docs/cli.md): the automatic mode exports them at the fixed size at once instead of
+# spending a failed trace. Beyond these, rsadapt.checks.check_stereo_pair returns int(H), int(W), which
+# pins the size of every network it checks.
 FIXED_SIZE = {
-    "cfnet": "the cascade's per-pixel candidate ranges and the pyramid pooling sizes are computed in Python "
-             "from the feature size",
-    "hmsmnet": "the cost volume zeroes the out-of-image columns in a Python loop bounded by min(k, width)",
-    "pasmnet": "the attention band and the closing are built in Python from the feature width",
-    "gwc_timm": "the correlation volume's unfold and the padding to 16 are specialised to the traced width",
+    "cfnet": "it pads to 32 only when the size needs it (a Python branch on the size) and computes its "
+             "pyramid-pooling kernels with numpy from the feature size",
+    "hmsmnet": "it pads the input and its 3-D volumes to their divisors only when the size needs it and adds "
+               "a disparity block when the coarsest level would hold one value (Python branches on the size)",
+    "pasmnet": "it keys its cached attention-band masks by the feature width and reads its closing disk's "
+               "area as a Python number",
+    "gwc_timm": "it pads to its divisor, and the correlation volume its input, only when the size needs it "
+                "(Python branches on the size)",
 }
 
 
@@ -199,8 +213,8 @@ def export_onnx(model, out: str | Path, *, height: int, width: int, dynamic: boo
         import onnx  # noqa: F401
         import onnxscript  # noqa: F401
     except ModuleNotFoundError as exc:
-        raise RsadaptError(f"export --format onnx needs the {exc.name!r} package (pip install onnx onnxscript "
-                           f"onnxruntime, or `pip install 'rsadapt[dev]'`)") from None
+        raise RsadaptError(f"export --format onnx needs the {exc.name!r} package: pip install 'rsadapt[onnx]' "
+                           f"(onnx, onnxscript, onnxruntime)") from None
     model = model.eval()
     graph = ExportGraph(model, nodata=model.card.nodata if nodata is None else nodata).eval()
     inputs = example_inputs(model, height, width)
@@ -293,9 +307,13 @@ def export_torchscript(model, out: str | Path, *, height: int, width: int, nodat
     graph = ExportGraph(model, nodata=model.card.nodata if nodata is None else nodata).eval()
     inputs = example_inputs(model, height, width)
     start = time.perf_counter()
-    with warnings.catch_warnings(), torch.no_grad():
+    with warnings.catch_warnings(), _tracing_backend(), torch.enable_grad():  # the portable path, as for ONNX
         warnings.simplefilter("ignore")
-        traced = torch.jit.trace(graph, inputs, check_trace=False)
+        try:
+            traced = torch.jit.trace(graph, inputs, check_trace=False)
+        except Exception as exc:  # noqa: BLE001 - tracing raises whatever the traced Python raises
+            raise RsadaptError(f"{model.arch}: cannot be traced to TorchScript ({_first_line(exc)}); "
+                               f"use --format onnx") from None
     out = Path(out)
     extra = {"rsadapt.card.json": json.dumps(model.card.to_dict(), default=str)}
     torch.jit.save(traced, str(out), _extra_files=extra)

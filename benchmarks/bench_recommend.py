@@ -73,6 +73,41 @@ def _epe(model, spec: str, max_samples=None) -> float:
     return float(res["datasets"][spec]["image_mean"]["epe"])
 
 
+def weights_cv(cands, dist, epe) -> dict:
+    """Group weights chosen on the other targets, tested on each held-out one (leave one target out): what
+    a calibration of the distance on a study matrix would buy. Weights from {0, 1, 2} per group."""
+    import itertools
+
+    groups = [g for g in GROUPS if g in dist[(cands[0], cands[0])]]
+    grid = [w for w in itertools.product((0, 1, 2), repeat=len(groups)) if any(w)]
+
+    def total(t, c, w):
+        return sum(wi * dist[(t, c)][g] for wi, g in zip(w, groups)) / sum(w)
+
+    def rho(t, w, include_self):
+        pool = [c for c in cands if include_self or c != t]
+        return spearman([total(t, c, w) for c in pool], [epe[(t, c)] for c in pool])
+
+    out = {}
+    for include_self, label in ((True, "with_self"), (False, "without_self")):
+        held, gaps, chosen = [], [], []
+        for t in cands:
+            train = [u for u in cands if u != t]
+            best = max(grid, key=lambda w: np.nanmean([rho(u, w, include_self) for u in train]))
+            chosen.append(dict(zip(groups, best)))
+            held.append(rho(t, best, include_self))
+            pool = [c for c in cands if include_self or c != t]
+            top = min(pool, key=lambda c: total(t, c, best))
+            gaps.append(epe[(t, top)] / min(epe[(t, c)] for c in pool) - 1.0)
+        out[label] = {"spearman_per_target": held, "spearman_mean": float(np.nanmean(held)),
+                      "top1_gap_per_target": gaps, "top1_within_10pct": int(sum(g <= 0.10 + 1e-12 for g in gaps)),
+                      "weights_per_fold": chosen}
+        print(f"  group weights calibrated on the other targets (leave one target out), {label.replace('_', ' ')}: "
+              f"held-out Spearman mean {np.nanmean(held):.3f} (per target {', '.join(f'{r:.2f}' for r in held)}); "
+              f"top-1 within 10 % on {out[label]['top1_within_10pct']}/{len(gaps)}; weights of fold 1: {chosen[0]}")
+    return out
+
+
 def synthetic(args, enc) -> dict:
     from rsadapt import zoo
 
@@ -160,6 +195,7 @@ def synthetic(args, enc) -> dict:
               + ", ".join(f"{g} {v:.2f}" for g, v in summary["groups"][label].items()))
         print(f"  CE of each candidate's model on the target instead (label-free model selection): Spearman mean "
               f"{np.nanmean(r_ce):.3f}, top-1 mean excess {100 * np.mean(g_ce):.1f} %")
+    summary["weights_cv"] = weights_cv(cands, dist, epe)
     # the study's claim: region similarity vs sensor similarity as predictors of EPE
     rho_region, rho_sensor, ratio_r, ratio_s = [], [], [], []
     for t in cands:

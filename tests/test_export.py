@@ -129,7 +129,7 @@ def test_torchscript_of_a_shifted_range_is_a_clear_error(tmp_path):
 
 def test_cli_export_writes_a_checked_onnx_file(tmp_path, capsys):
     out = tmp_path / "tiny.onnx"
-    code = main(["export", "--model", "gwc_timm_tiny", "--disp-range", "-8", "8", "--normalization", "image",
+    code = main(["export", "--model", "hmsmnet_tiny", "--disp-range", "-8", "8", "--normalization", "image",
                  "--size", "48", "64", "--static", "--out", str(out)])
     assert code == 0
     info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -146,7 +146,7 @@ def test_cli_export_writes_a_checked_onnx_file(tmp_path, capsys):
 def test_cli_export_bad_arguments_are_one_line_errors_and_keep_an_existing_output(tmp_path, capsys, argv, message):
     out = tmp_path / "model.onnx"
     out.write_bytes(b"previous export")
-    code = main(["export", "--model", "gwc_timm_tiny", "--disp-range", "-8", "8", "--normalization", "image",
+    code = main(["export", "--model", "hmsmnet_tiny", "--disp-range", "-8", "8", "--normalization", "image",
                  "--out", str(out), *argv])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and message in err, err

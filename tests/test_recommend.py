@@ -243,6 +243,8 @@ def test_verb_on_a_users_folder_writes_ranking_json_and_plot(tmp_path, capsys):
     (["--target", TARGET, "--candidates", SAME, "--plot", "x.bmpx"], "unknown image type"),
     (["--target", TARGET, "--candidates", SAME, "--json", "/nonexistent-dir/r.json"], "does not exist"),
     (["--target", TARGET, "--candidates", SAME, "--max-pairs", "0"], "--max-pairs 0"),
+    (["--target", TARGET, "--candidates", SAME, "--weights", "height=2"], "'height=2' is not GROUP=W"),
+    (["--target", TARGET, "--candidates", SAME, "--weights", "disparity=x"], "weight 'x' of disparity"),
 ])
 def test_bad_inputs_are_one_line_errors(argv, needle, capsys):
     try:
@@ -252,6 +254,16 @@ def test_bad_inputs_are_one_line_errors(argv, needle, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("rsadapt: error:") and needle in err, err
+
+
+def test_weights_select_the_groups_of_the_distance(tmp_path, capsys):
+    out = tmp_path / "w.json"
+    assert main(["recommend", "--target", TARGET, "--candidates", SAME, OTHERS[0], "--max-pairs", "2",
+                 "--encoder", "none", "--weights", "disparity=1,radiometry=0,gradient=0,spectrum=0,objects=0",
+                 "--json", str(out), "--quiet"]) == 0
+    ranking = json.loads(out.read_text())["ranking"]
+    assert all(r["distance"] == pytest.approx(r["groups"]["disparity"]) for r in ranking)
+    capsys.readouterr()
 
 
 def test_a_failed_run_leaves_an_existing_json_intact(tmp_path, capsys):

@@ -27,6 +27,9 @@ def register(sub) -> None:
                         "hmsmnet_lite.synth features), timm, none, or a zoo tag")
     p.add_argument("--search-range", type=int, nargs=2, metavar=("DMIN", "DMAX"), default=(-64, 64),
                    help="SGBM disparity search range of the descriptors (default -64 64)")
+    p.add_argument("--weights", metavar="GROUP=W,...",
+                   help="--candidates: weights of the distance's groups (radiometry, gradient, spectrum, objects, "
+                        "disparity, encoder; 1 each by default), e.g. disparity=2,radiometry=0")
     p.add_argument("--no-distance", action="store_true", help="--zoo: skip the training-set distance column")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
@@ -45,6 +48,26 @@ def _check_out(path: str | None, flag: str, suffixes=None) -> None:
                            f"(use {', '.join(suffixes)})")
 
 
+def parse_weights(text: str | None) -> dict[str, float] | None:
+    from ..recommend import GROUPS
+
+    if not text:
+        return None
+    out = {}
+    for item in text.split(","):
+        key, eq, value = item.partition("=")
+        key = key.strip()
+        if key not in GROUPS or not eq:
+            raise RsadaptError(f"--weights {text!r}: {item!r} is not GROUP=W with GROUP one of {', '.join(GROUPS)}")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            raise RsadaptError(f"--weights {text!r}: weight {value!r} of {key} is not a number") from None
+        if out[key] < 0:
+            raise RsadaptError(f"--weights {text!r}: weight of {key} must be ≥ 0")
+    return out
+
+
 def run(args) -> int:
     from ..recommend import recommend_models, recommend_training_sets
     from ..recommend.report import table, write_json, write_plot
@@ -54,6 +77,7 @@ def run(args) -> int:
     dmin, dmax = args.search_range
     if dmax <= dmin:
         raise RsadaptError(f"--search-range {dmin} {dmax}: DMAX must exceed DMIN")
+    weights = parse_weights(args.weights)
     _check_out(args.json, "--json")
     _check_out(args.plot, "--plot", PLOT_SUFFIXES)
     if args.zoo is not None:
@@ -62,7 +86,7 @@ def run(args) -> int:
                                search_range=(dmin, dmax), quiet=args.quiet)
     else:
         rec = recommend_training_sets(args.target, args.candidates, max_pairs=args.max_pairs, encoder=args.encoder,
-                                      search_range=(dmin, dmax), quiet=args.quiet)
+                                      weights=weights, search_range=(dmin, dmax), quiet=args.quiet)
     print(f"target: {rec.target}" + (f"   encoder: {rec.encoder}" if rec.encoder else ""))
     print(table(rec))
     if args.json:

@@ -63,6 +63,8 @@ def recommend_training_sets(target, candidates: Sequence[str], *, max_pairs: int
     for g in weights or {}:
         if g not in GROUPS:
             raise RsadaptError(f"recommend: unknown distance group {g!r} (known: {', '.join(GROUPS)})")
+    if weights is not None and not any(weights.get(g, 1.0) > 0 for g in GROUPS):
+        raise RsadaptError(f"recommend: the weights {weights} give every distance group weight 0")
     spec, dataset = _open_target(target)
     from ..api import load_dataset
 

@@ -1,5 +1,6 @@
-"""CFNet plugin: fidelity to the authors' state_dict, signed ranges, gradients, sizes, bands, and a
-known-shift training run on a real US3D texture."""
+"""CFNet plugin: fidelity to the authors' state_dict, signed ranges, gradients, cascade clamps, fast
+inference. The contracts every network keeps (bad inputs, band adaptation, odd sizes, learning a known
+shift) are in test_models_registry."""
 from __future__ import annotations
 
 import json
@@ -12,13 +13,18 @@ import torch.nn.functional as F
 import rsadapt
 from rsadapt.errors import RsadaptError
 from rsadapt_cfnet import cost
-from rsadapt_cfnet.model import LOSS_WEIGHTS, cfnet_tiny, load_checkpoint_state_dict
+from rsadapt.nn import load_weights
+from rsadapt_cfnet import LOSS_WEIGHTS
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 REFERENCE = SHARED / "reference" / "cfnet_state_dict_shapes.json"
 UNUSED = ("combine1.combine3.", "combine1.redir3.")  # in the authors' model, never called
 RANGE_PARAMS = ("gamma_s3", "beta_s3", "gamma_s2", "beta_s2")
 SIGNED = (-24, 8)
+
+
+def cfnet_tiny(**kwargs):
+    return rsadapt.create_model("cfnet_tiny", **kwargs)
 
 
 def _pair(b=1, c=3, h=64, w=128, seed=0):
@@ -45,7 +51,7 @@ def test_state_dict_matches_authors():
     assert sum(p.numel() for p in model.parameters()) == 23_051_396
     # a checkpoint as the authors save it (DataParallel prefix, {"model": ...}) loads strictly
     ckpt = {"model": {f"module.{k}": torch.full(v.shape, 0.5) for k, v in model.state_dict().items()}}
-    load_checkpoint_state_dict(model, ckpt)
+    load_weights(model, ckpt)
     assert torch.all(model.dres3.conv1[0][0].weight == 0.5)
 
 
@@ -114,31 +120,6 @@ def test_eval_fields_and_odd_sizes():
     assert out.disparity.min() >= SIGNED[0] and out.disparity.max() < SIGNED[0] + 2 * (SIGNED[1] - SIGNED[0])
 
 
-def test_bad_inputs_raise():
-    with pytest.raises(RsadaptError, match="dmin < dmax"):
-        cfnet_tiny(disp_range=(8, 8))
-    with pytest.raises(RsadaptError, match="unknown argument"):
-        cfnet_tiny(disp_range=SIGNED, maxdisp=192)
-    with pytest.raises(RsadaptError, match="in_chans=3"):
-        cfnet_tiny(disp_range=SIGNED)(*_pair(c=1))
-
-
-def test_one_band_from_three_band_weights():
-    torch.manual_seed(0)
-    rgb = cfnet_tiny(disp_range=SIGNED, differentiable_range=True).eval()
-    gray = cfnet_tiny(disp_range=SIGNED, in_chans=1, differentiable_range=True).eval()
-    load_checkpoint_state_dict(gray, rgb.state_dict())
-    first = gray.feature_extraction.firstconv[0][0].weight
-    assert first.shape[1] == 1
-    assert torch.allclose(first, rgb.feature_extraction.firstconv[0][0].weight.sum(1, keepdim=True))
-    g, h = _pair(c=1)
-    with torch.inference_mode():
-        d_gray = gray(g, h).disparity
-        d_rgb = rgb(g.expand(-1, 3, -1, -1), h.expand(-1, 3, -1, -1)).disparity
-    assert d_gray.shape == (1, 1, 64, 128)
-    assert (d_gray - d_rgb).abs().median() < 1e-3
-
-
 def test_pyramid_pooling_kernels_as_the_authors():
     from rsadapt_cfnet.blocks import pool_kernels
 
@@ -185,44 +166,6 @@ def test_supervised_loss_compares_all_nine_outputs_at_full_resolution():
     want = sum(w * F.smooth_l1_loss(p.disparity[keep], gt[keep]) for w, p in zip(LOSS_WEIGHTS, preds))
     assert len(preds) == 9 and float(result.total.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
     assert float(result.total.detach()) > 0.1
-
-
-def _us3d_strip(height=32, width=136):
-    tiles = sorted((SHARED / "data" / "us3d-jax" / "left").glob("*.tif"))
-    if not tiles:
-        pytest.skip(f"shared US3D tiles absent under {SHARED / 'data' / 'us3d-jax'}")
-    import tifffile
-
-    image = torch.from_numpy(tifffile.imread(tiles[0])[300:300 + height, 300:300 + width].copy()).float()
-    image = image.permute(2, 0, 1) if image.dim() == 3 else image[None]
-    return (image - image.mean()) / image.std()
-
-
-@pytest.mark.slow
-def test_known_negative_shift_is_learned():
-    """Two pairs from one real texture, right shifted by d = −5 and d = −2 (x_right = x_left − d): one
-    network must get both below 1 px, so it has to match rather than output a constant."""
-    strip = _us3d_strip()
-    shifts = (-5, -2)
-    left = torch.stack([strip[:, :, -d:-d + 128] for d in shifts])  # left(x) = strip(x − d) = right(x − d)
-    right = torch.stack([strip[:, :, :128] for _ in shifts])
-    target = torch.tensor(shifts, dtype=torch.float32).view(2, 1, 1, 1)
-    torch.manual_seed(0)
-    model = cfnet_tiny(disp_range=SIGNED, range_clamp="range")  # searches inside the range: fewer steps
-    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for _ in range(60):
-        out = model(left, right)
-        loss = sum(w * F.smooth_l1_loss(p.disparity, target.expand_as(p.disparity))
-                   for w, p in zip(LOSS_WEIGHTS, out.multiscale))
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-    model.eval()
-    with torch.inference_mode():
-        pred = model(left, right).disparity
-    interior = (pred - target)[:, :, 4:-4, 8:-16].abs()  # right border: matches leave the image
-    epe = interior.mean(dim=(1, 2, 3))
-    assert (epe < 1.0).all(), epe.tolist()
 
 
 def _plain_forward(model, left, right):

@@ -1,4 +1,5 @@
-"""gwc_timm plugin: positive-only range, built-in backbone, correlation volume, timm path.
+"""gwc_timm plugin: positive-only range, built-in backbone, correlation volume, timm path (the contracts every
+network keeps are in test_models_registry).
 
 The timm tests skip where timm does not import (the CPU torch of ``make test`` has no matching
 torchvision); ``make test-timm`` runs this file in a second venv with CUDA torch + torchvision + timm,
@@ -21,7 +22,11 @@ import torch.nn.functional as F
 import rsadapt
 from rsadapt.errors import RsadaptError
 from rsadapt_gwc_timm.blocks import groupwise_correlation_volume
-from rsadapt_gwc_timm.model import gwc_timm_tiny, timm_available
+from rsadapt_gwc_timm.model import timm_available
+
+
+def gwc_timm_tiny(**kwargs):
+    return rsadapt.create_model("gwc_timm_tiny", **kwargs)
 
 
 @pytest.mark.parametrize("name", ["gwc_timm", "gwc_timm_lite", "gwc_timm_tiny"])
@@ -69,18 +74,6 @@ def test_correlation_volume_matches_its_definition():
                 expected = (left[0, 3 * g:3 * g + 3, :, x] * right[0, 3 * g:3 * g + 3, :, x - k]).mean(0) \
                     if x - k >= 0 else torch.zeros(3)
                 assert torch.allclose(vol[0, g, k, :, x], expected, atol=1e-6)
-
-
-def test_rgb_weights_load_into_one_band_model():
-    torch.manual_seed(0)
-    rgb = gwc_timm_tiny(in_chans=3).eval()
-    gray = gwc_timm_tiny(in_chans=1).eval()
-    gray.load_state_dict(rgb.state_dict(), strict=True)
-    left, right = torch.randn(1, 1, 32, 64), torch.randn(1, 1, 32, 64)
-    with torch.inference_mode():
-        a = rgb(left.expand(-1, 3, -1, -1), right.expand(-1, 3, -1, -1)).disparity
-        b = gray(left, right).disparity
-    assert torch.allclose(a, b, atol=1e-4)
 
 
 def test_timm_backbone_missing_is_a_clear_error():
@@ -172,8 +165,8 @@ def _shifted_texture_pairs(us3d_dir, shifts, h=64, w=128):
     tifffile = pytest.importorskip("tifffile")
     tile = tifffile.imread(sorted((us3d_dir / "left").glob("*.tif"))[0]).astype(np.float32)
 
-    def pair(y0, x0, d):
-        left, right = tile[y0:y0 + h, x0:x0 + w], tile[y0:y0 + h, x0 - d:x0 - d + w]
+    def pair(y0, x0, d):  # left(x) = T(x0 + x), right(x') = T(x0 + d + x'): left x is at x' = x − d
+        left, right = tile[y0:y0 + h, x0:x0 + w], tile[y0:y0 + h, x0 + d:x0 + d + w]
         mean, std = left.mean((0, 1)), left.std((0, 1)) + 1e-6
         return [torch.from_numpy(((a - mean) / std).transpose(2, 0, 1).copy()) for a in (left, right)]
 
@@ -283,19 +276,6 @@ def test_a_default_card_made_in_the_other_venv_rebuilds_the_same_network_here(tm
         return
     np.testing.assert_allclose(_predict_here(tmp_path / "gwc_timm.other", left, right), np.load(tmp_path / "other.npy"),
                                atol=1e-4)
-
-
-def test_learns_a_known_positive_shift_on_real_texture(us3d_dir):
-    shifts = [5, 13]  # two crops, two shifts: a constant output cannot pass
-    left, right, target = _shifted_texture_pairs(us3d_dir, shifts)
-    torch.manual_seed(0)
-    model = gwc_timm_tiny(disp_range=(0, 32))
-    _fit(model, left, right, target, steps=120)
-    model.eval()
-    with torch.inference_mode():
-        err = (model(left, right).disparity - target)[..., 8:-8, 16:-16].abs()
-    for i, d in enumerate(shifts):
-        assert err[i].mean() < 1.5, (d, err[i].mean().item())
 
 
 def test_the_card_records_the_resolved_backbone_and_rebuilds_the_same_network_elsewhere(tmp_path, monkeypatch):

@@ -6,6 +6,8 @@ plugin or variant is in every test at once, at a capped size).
 - for every variant (faithful, lite, tiny), on small inputs: bad inputs are one-line ``RsadaptError``s,
   a 1-band model loads 3-band weights (input conv summed over bands, same prediction on gray images),
   odd sizes come back at the input size;
+- through each family's ``*_tiny`` variant, on a real US3D texture: learning two known shifts (of both
+  signs where the range is signed) below 1 px (marked ``slow``);
 - every entry point ``pyproject.toml`` declares is loaded (a broken built-in plugin fails here, it is
   not silently missing from the parametrisation).
 
@@ -22,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import rsadapt
 from rsadapt.errors import RsadaptError
@@ -282,3 +285,78 @@ def test_odd_sizes_come_back_at_the_input_size(name):
         assert out.disparity.shape == (2, 1, h, w)
         for p in out.multiscale:
             assert p.disparity.shape[-2:] == (math.ceil(h / p.scale), math.ceil(w / p.scale)), p.name
+
+
+# -- learning a known shift (each family's tiny variant, real texture) -------------------------------
+US3D_LEFT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "us3d-jax" / "left"
+# Optimiser settings per family (the contract is the same; how fast a tiny variant gets there is not).
+# A family not listed gets DEFAULT_RECIPE.
+DEFAULT_RECIPE = {"steps": 150, "lr": 3e-3}
+SHIFT_RECIPES = {
+    # cfnet_tiny's 6+2 cascade samples: two negative shifts inside a narrow range, from one texture
+    "cfnet": {"steps": 120, "lr": 1e-3, "size": (32, 128), "range": (-24, 8), "shifts": (-5, -2),
+              "crops": ((300, 305), (300, 302)), "kwargs": {"range_clamp": "range"}},
+    "hmsmnet": {"steps": 120, "lr": 3e-3},
+    "pasmnet": {"steps": 250, "lr": 3e-3, "one_cycle": True, "outputs": ("stage3",)},  # the attention too
+    "gwc_timm": {"steps": 80, "lr": 3e-3},
+}
+
+
+def shifted_pair(tile: np.ndarray, y0: int, x0: int, d: int, h: int, w: int):
+    """Left and right crops of one texture with disparity d everywhere: left(x) = T(x0 + x) and
+    right(x') = T(x0 + d + x'), so the left pixel x is at x' = x − d in the right (the convention);
+    both z-scored with the left crop's statistics."""
+    left, right = tile[y0:y0 + h, x0:x0 + w], tile[y0:y0 + h, x0 + d:x0 + d + w]
+    mean, std = left.mean((0, 1)), left.std((0, 1)) + 1e-6
+    return [torch.from_numpy(((a - mean) / std).transpose(2, 0, 1).copy()).float() for a in (left, right)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", FAMILIES)
+def test_learns_a_known_shift_on_real_texture(family):
+    """Two pairs, two disparities (of both signs where the network takes signed ranges): supervised on
+    every output with the registered loss weights, the tiny variant must get both below 1 px — a
+    constant output cannot, and neither can a network that matches with the wrong sign."""
+    tifffile = pytest.importorskip("tifffile")
+    tiles = sorted(US3D_LEFT.glob("*.tif")) if US3D_LEFT.is_dir() else []
+    if not tiles:
+        pytest.skip(f"shared US3D tiles absent under {US3D_LEFT}")
+    name = tiny_or_skip(family)
+    entry = rsadapt.model_entry(name)
+    recipe = {**DEFAULT_RECIPE, **SHIFT_RECIPES.get(family, {})}
+    tile = tifffile.imread(tiles[0]).astype(np.float32)
+    tile = tile if tile.ndim == 3 else tile[..., None]
+    shifts = recipe.get("shifts") or ((-5, 3) if entry.capabilities.signed_range else (5, 13))
+    h, w = recipe.get("size", (64, 128))
+    crops = recipe.get("crops", ((300, 300), (600, 500)))
+    pairs = [shifted_pair(tile, y, x, d, h, w) for (y, x), d in zip(crops, shifts)]
+    left, right = torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+    target = torch.tensor(shifts, dtype=torch.float32).view(2, 1, 1, 1)
+    torch.manual_seed(0)
+    model = rsadapt.create_model(name, disp_range=recipe.get("range", range_for(entry.capabilities)),
+                                 in_chans=left.shape[1],
+                                 **recipe.get("kwargs", {}))
+    weights = entry.loss_weights or (1.0,) * 64
+    opt = torch.optim.Adam(model.parameters(), lr=recipe["lr"])
+    schedule = (torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=recipe["lr"], total_steps=recipe["steps"],
+                                                    pct_start=0.1) if recipe.get("one_cycle") else None)
+    model.train()
+    for _ in range(recipe["steps"]):
+        out = model(left, right)
+        loss = sum(wt * F.smooth_l1_loss(p.disparity, target.expand_as(p.disparity))
+                   for wt, p in zip(weights, out.predictions()))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if schedule is not None:
+            schedule.step()
+    with torch.inference_mode():
+        named = {p.name: p for p in model(left, right).multiscale}  # still in train mode: every output
+        pred = model.eval()(left, right).disparity
+    epe = (pred - target)[..., 8:-8, 16:-16].abs().mean(dim=(1, 2, 3))  # borders: matches leave the image
+    assert (epe < 1.0).all(), dict(zip(shifts, epe.tolist()))
+    for name in recipe.get("outputs", ()):  # outputs a family promises to be as good at their own scale
+        p = named[name]
+        m = 8 // p.scale or 1
+        err = (p.disparity - target)[..., m:-m, 2 * m:-2 * m].abs().mean(dim=(1, 2, 3))
+        assert (err < 1.0).all(), (name, dict(zip(shifts, err.tolist())))

@@ -29,19 +29,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from rsadapt import ScalePrediction, StereoOutput
-from rsadapt.api import check_disp_range
 from rsadapt.errors import RsadaptError
+from rsadapt.nn import check_disp_range, crop_to, pad_to_divisor
 
+from . import CAPABILITIES, LOSS_WEIGHTS  # noqa: F401  (LOSS_WEIGHTS: the order of OUTPUT_NAMES)
 from . import cost
 from .blocks import FeatureExtraction, Hourglass, HourglassUp, classifier, residual, residual_pair
 
-DIVISOR = 32  # five stride-2 levels in the feature net
-RANGE_DIVISOR = 32  # the 1/32 volume needs whole candidates
-FIRST_CONV_KEY = "feature_extraction.firstconv.0.0.weight"
-# the authors' loss weights: stage (fused, cascade 1/4, cascade 1/2) × output within a stage
-STAGE_WEIGHTS = (0.5, 1.0, 2.0)
-OUTPUT_WEIGHTS = (0.5, 0.7, 1.0)
-LOSS_WEIGHTS = tuple(round(s * o, 4) for s in STAGE_WEIGHTS for o in OUTPUT_WEIGHTS)
+DIVISOR = CAPABILITIES.divisor  # five stride-2 levels in the feature net
+RANGE_DIVISOR = CAPABILITIES.range_divisor  # the 1/32 volume needs whole candidates
 OUTPUT_NAMES = tuple(f"{stage}.{out}" for stage in ("fused", "cascade4", "cascade2") for out in ("pre", "hg1", "hg2"))
 
 
@@ -117,12 +113,9 @@ class CFNet(nn.Module):
         super().__init__()
         config = config or CFNetConfig()
         config.validate()
-        if not isinstance(in_chans, int) or in_chans < 1:
-            raise RsadaptError(f"cfnet: in_chans must be a positive integer, got {in_chans!r}")
-        self.disp_range = check_disp_range(disp_range, "cfnet disp_range")
+        self.disp_range = check_disp_range(disp_range, "cfnet: disp_range")
         self.fused_range = fused_grid(self.disp_range)
         self.in_chans = in_chans
-        self.first_conv = FIRST_CONV_KEY  # the one weight `rsadapt convert` may refit to another band count
         self.config = config
         self.differentiable_range = bool(differentiable_range)
         if range_clamp not in RANGE_CLAMPS:
@@ -168,13 +161,6 @@ class CFNet(nn.Module):
                 nn.init.zeros_(m.bias)
 
     # -- forward -----------------------------------------------------------------------------------
-    def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
-        if left.dim() != 4 or left.shape != right.shape:
-            raise RsadaptError(f"cfnet: left and right must both be B×C×H×W of one shape, got "
-                               f"{tuple(left.shape)} and {tuple(right.shape)}")
-        if left.shape[1] != self.in_chans:
-            raise RsadaptError(f"cfnet: built for in_chans={self.in_chans}, got {left.shape[1]} bands")
-
     def _features(self, left: torch.Tensor, right: torch.Tensor):
         if self.training:  # separate passes: BatchNorm statistics per view, as the authors train
             return self.feature_extraction(left), self.feature_extraction(right)
@@ -230,12 +216,10 @@ class CFNet(nn.Module):
         return prob, disp
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
-        self._check_inputs(left, right)
         h, w = left.shape[-2:]
-        hp, wp = -(-h // DIVISOR) * DIVISOR, -(-w // DIVISOR) * DIVISOR
-        if (hp, wp) != (h, w):  # zero padding at the bottom and right keeps column indices unchanged
-            left = F.pad(left, (0, wp - w, 0, hp - h))
-            right = F.pad(right, (0, wp - w, 0, hp - h))
+        # zero padding at the bottom and right (the authors' choice) keeps column indices unchanged
+        left, right = pad_to_divisor(left, right, DIVISOR, mode="constant")
+        hp, wp = left.shape[-2:]
         fl, fr = self._features(left, right)
         c = self.config
         raw: list[torch.Tensor] = []
@@ -247,78 +231,26 @@ class CFNet(nn.Module):
                                     c.samples2)
         prob2, disp2 = self._cascade_stage("s2", 2, c.groups // 2, fl, fr, samples2, (hp, wp), raw)
 
-        final = cost.upsample_disparity(disp2, 2, (hp, wp))[..., :h, :w]
+        final = crop_to(cost.upsample_disparity(disp2, 2, (hp, wp)), h, w)
         sigma2 = cost.spread(prob2, samples2, disp2.detach())
-        extras = {"uncertainty": cost.upsample_disparity(sigma2, 2, (hp, wp))[..., :h, :w],
+        extras = {"uncertainty": crop_to(cost.upsample_disparity(sigma2, 2, (hp, wp)), h, w),
                   "fused_range": self.fused_range}
         # training: nine full-resolution predictions, coarse stage first (the authors' order and loss)
-        multiscale = [ScalePrediction(disp[..., :h, :w], 1, name) for name, disp in zip(OUTPUT_NAMES, raw)]
+        multiscale = [ScalePrediction(crop_to(disp, h, w), 1, name) for name, disp in zip(OUTPUT_NAMES, raw)]
         return StereoOutput(final, multiscale, extras)
 
 
-# -- checkpoints -------------------------------------------------------------------------------------
-def _adapt_first_conv(weight: torch.Tensor, in_chans: int) -> torch.Tensor:
-    """Input-band adaptation of a first-conv weight (timm's rule): 1 band sums the source bands; N bands
-    repeat them cyclically and rescale so a constant image gives the same response."""
-    src = weight.shape[1]
-    if in_chans == src:
-        return weight
-    if in_chans == 1:
-        return weight.sum(1, keepdim=True)
-    reps = -(-in_chans // src)
-    return weight.repeat(1, reps, 1, 1)[:, :in_chans] * (src / in_chans)
-
-
-def load_checkpoint_state_dict(model: CFNet, state_dict: dict, source: str = "checkpoint") -> CFNet:
-    """Load the authors' (or our) weights strictly, after unwrapping ``{"model": …}``, dropping the
-    DataParallel ``module.`` prefix and adapting the first conv to ``model.in_chans``."""
-    for key in ("model", "state_dict"):
-        if isinstance(state_dict.get(key), dict):
-            state_dict = state_dict[key]
-    sd = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
-    if FIRST_CONV_KEY in sd:
-        sd[FIRST_CONV_KEY] = _adapt_first_conv(sd[FIRST_CONV_KEY], model.in_chans)
-    own = model.state_dict()
-    missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
-    if missing or unexpected:
-        raise RsadaptError(f"{source}: does not match cfnet: {len(missing)} missing keys (e.g. {missing[:2]}), "
-                           f"{len(unexpected)} unexpected (e.g. {unexpected[:2]})")
-    wrong = [k for k in own if tuple(own[k].shape) != tuple(sd[k].shape)]
-    if wrong:
-        k = wrong[0]
-        raise RsadaptError(f"{source}: {len(wrong)} shape mismatches, e.g. {k}: {tuple(sd[k].shape)} "
-                           f"vs model {tuple(own[k].shape)} (wrong width variant?)")
-    model.load_state_dict(sd, strict=True)
-    return model
-
-
-# -- factories ---------------------------------------------------------------------------------------
+# -- the factory of every variant -------------------------------------------------------------------
 _CONFIG_KEYS = {f.name for f in fields(CFNetConfig)}
 
 
-def _build(width: float, disp_range, in_chans: int, kwargs: dict, **preset) -> CFNet:
-    differentiable = kwargs.pop("differentiable_range", False)
-    range_clamp = kwargs.pop("range_clamp", "authors")
-    width = kwargs.pop("width", width)
-    unknown = set(kwargs) - _CONFIG_KEYS
+def build(disp_range=(0, 256), in_chans: int = 3, width: float = 1.0, differentiable_range: bool = False,
+          range_clamp: str = "authors", **config) -> CFNet:
+    """CFNet at ``width`` × the published channels (1.0: 23.05 M parameters, the authors' checkpoints load
+    strictly), with any :class:`CFNetConfig` field overridden (e.g. ``samples4``)."""
+    unknown = set(config) - _CONFIG_KEYS
     if unknown:
         raise RsadaptError(f"cfnet: unknown argument(s) {', '.join(sorted(unknown))}; known: width, "
                            f"differentiable_range, range_clamp, {', '.join(sorted(_CONFIG_KEYS))}")
-    config = replace(CFNetConfig().scaled(width), **{**preset, **kwargs})
-    return CFNet(disp_range=disp_range, in_chans=in_chans, config=config, differentiable_range=differentiable,
-                 range_clamp=range_clamp)
-
-
-def cfnet(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:
-    """The published CFNet (23.05 M parameters; the authors' checkpoints load strictly)."""
-    return _build(1.0, disp_range, in_chans, kwargs)
-
-
-def cfnet_lite(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:
-    """¼ width, same cascade (14+2 / 10+2 samples): trainable on 2 CPU cores."""
-    return _build(0.25, disp_range, in_chans, kwargs)
-
-
-def cfnet_tiny(disp_range=(0, 256), in_chans: int = 3, **kwargs) -> CFNet:
-    """⅛ width and 6+2 samples per cascade stage: unit tests."""
-    return _build(0.125, disp_range, in_chans, kwargs, samples4=6, samples2=6)
+    return CFNet(disp_range=disp_range, in_chans=in_chans, config=replace(CFNetConfig().scaled(width), **config),
+                 differentiable_range=differentiable_range, range_clamp=range_clamp)

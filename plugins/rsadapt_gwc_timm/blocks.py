@@ -2,7 +2,6 @@
 correlation volume over [0, D) and a 3D hourglass."""
 from __future__ import annotations
 
-import math
 
 import torch
 import torch.nn.functional as F
@@ -115,14 +114,3 @@ def soft_argmin(cost: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
     """B×D×H×W matching cost (lower = better) → B×1×H×W expected candidate."""
     prob = torch.softmax(-cost, dim=1)
     return torch.einsum("bdhw,d->bhw", prob, candidates).unsqueeze(1)
-
-
-def adapt_input_conv(weight: torch.Tensor, in_chans: int) -> torch.Tensor:
-    """First-conv weight O×C×k×k → ``in_chans`` inputs: 3 → 1 sums the bands, otherwise the bands
-    are cycled and rescaled by C / in_chans so the response keeps its magnitude."""
-    src = weight.shape[1]
-    if src == in_chans:
-        return weight
-    if in_chans == 1:
-        return weight.sum(dim=1, keepdim=True)
-    return weight.repeat(1, math.ceil(in_chans / src), 1, 1)[:, :in_chans] * (src / in_chans)

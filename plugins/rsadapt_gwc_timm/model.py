@@ -4,7 +4,10 @@ backbone → neck to 1/4 → group-wise correlation over [0, maxdisp) at 1/4 →
 soft-argmin at 1/4 → bilinear upsample. It accepts **only** ranges [0, maxdisp) on purpose: it is the
 "generic network" that ``rsadapt.adapt`` turns into a signed one by shifting the right image.
 ``maxdisp`` is rounded up to a multiple of 4 (one candidate per 1/4 pixel); ``self.disp_range`` is
-``(0, maxdisp)``.
+``(0, maxdisp)``. The variants are settings of :class:`GwcTimm` registered in the package's ``__init__``;
+rsadapt checks the input pair before ``forward`` runs and refits the input conv to another band count on
+load (the built-in stem as declared in ``CAPABILITIES.first_conv``; a timm backbone's own stem through
+``self.first_conv``).
 """
 from __future__ import annotations
 
@@ -16,12 +19,13 @@ from torch import nn
 
 from rsadapt import ScalePrediction, StereoOutput
 from rsadapt.errors import RsadaptError
+from rsadapt.nn import check_disp_range, crop_to, pad_to_divisor
 
-from .blocks import (BasicBackbone, Hourglass3d, QuarterNeck, adapt_input_conv, conv3d_bn,
-                     groupwise_correlation_volume, soft_argmin)
+from . import _BUILTIN, CAPABILITIES
+from .blocks import BasicBackbone, Hourglass3d, QuarterNeck, conv3d_bn, groupwise_correlation_volume, soft_argmin
 
-RANGE_DIVISOR = 4
-BUILTIN_BACKBONE = "basic"
+RANGE_DIVISOR = CAPABILITIES.range_divisor
+BUILTIN_BACKBONE = _BUILTIN
 
 
 def timm_available() -> bool:
@@ -33,15 +37,11 @@ def timm_available() -> bool:
 
 
 def check_positive_range(disp_range) -> tuple[int, int]:
-    try:
-        dmin, dmax = (float(v) for v in disp_range)
-    except (TypeError, ValueError):
-        raise RsadaptError(f"gwc_timm: disp_range must be (0, maxdisp), got {disp_range!r}") from None
+    """``(0, maxdisp)`` with maxdisp rounded up to the candidate step; a negative dmin points to the adapter."""
+    dmin, dmax = check_disp_range(disp_range, "gwc_timm: disp_range")
     if dmin < 0:
         raise RsadaptError(f"gwc_timm supports only [0, maxdisp); use rsadapt.adapt for signed ranges "
                            f"(got disp_range={tuple(disp_range)!r})")
-    if not math.isfinite(dmax) or dmax <= dmin:
-        raise RsadaptError(f"gwc_timm: disp_range must have dmin < dmax, got {tuple(disp_range)!r}")
     return 0, RANGE_DIVISOR * math.ceil(dmax / RANGE_DIVISOR)
 
 
@@ -85,8 +85,6 @@ class GwcTimm(nn.Module):
                  pretrained_backbone: bool = False, backbone_width: int = 32, feature_ch: int = 96,
                  groups: int = 24, volume_ch: int = 32) -> None:
         super().__init__()
-        if not isinstance(in_chans, int) or in_chans < 1:
-            raise RsadaptError(f"gwc_timm: in_chans must be a positive integer, got {in_chans!r}")
         if feature_ch % groups:
             raise RsadaptError(f"gwc_timm: feature_ch={feature_ch} is not a multiple of groups={groups}")
         self.disp_range = check_positive_range(disp_range)
@@ -113,64 +111,25 @@ class GwcTimm(nn.Module):
         self.head = nn.Sequential(conv3d_bn(volume_ch, volume_ch), nn.Conv3d(volume_ch, 1, 3, 1, 1))
         self.register_buffer("candidates", torch.arange(self.num_disp, dtype=torch.float32) * RANGE_DIVISOR,
                              persistent=False)
-        if not self.timm_backbone:
-            self._register_load_state_dict_pre_hook(self._adapt_band_count)
-
-    def _adapt_band_count(self, state_dict, prefix, *args, **kwargs) -> None:
-        key = prefix + "backbone.stem.0.0.weight"
-        weight = state_dict.get(key)
-        if weight is not None and weight.ndim == 4 and weight.shape[1] != self.in_chans:
-            state_dict[key] = adapt_input_conv(weight, self.in_chans)
+        if self.timm_backbone:  # timm's stem: its first convolution weight, whatever the family names it
+            stem = next(n for n, p in self.backbone.named_parameters() if p.dim() == 4)
+            self.first_conv = f"backbone.{stem}"
 
     def _regress(self, head: nn.Module, volume: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         quarter = soft_argmin(head(volume).squeeze(1), self.candidates)
         return F.interpolate(quarter, size=size, mode="bilinear", align_corners=False)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> StereoOutput:
-        if left.ndim != 4 or left.shape != right.shape:
-            raise RsadaptError(f"gwc_timm: left and right must be B×C×H×W of one shape, got "
-                               f"{tuple(left.shape)} and {tuple(right.shape)}")
-        if left.shape[1] != self.in_chans:
-            raise RsadaptError(f"gwc_timm: built for in_chans={self.in_chans}, got {left.shape[1]} bands")
         b, _, h, w = left.shape
-        ph, pw = (-h) % self.divisor, (-w) % self.divisor
-        pair = torch.cat([left, right], dim=0)
-        if ph or pw:
-            pair = F.pad(pair, (0, pw, 0, ph), mode="replicate")
-        feats = self.neck(self.backbone(pair))
+        left, right = pad_to_divisor(left, right, self.divisor)
+        feats = self.neck(self.backbone(torch.cat([left, right], dim=0)))
         volume = groupwise_correlation_volume(feats[:b], feats[b:], self.groups, self.num_disp)
         volume = self.stem3d(volume)
         refined = self.hourglass(volume)
-        size = (h + ph, w + pw)
-        final = self._regress(self.head, refined, size)[:, :, :h, :w]
+        size = tuple(left.shape[-2:])
+        final = crop_to(self._regress(self.head, refined, size), h, w)
         if not self.training:
             return StereoOutput(disparity=final)
-        stem = self._regress(self.head_stem, volume, size)[:, :, :h, :w]
+        stem = crop_to(self._regress(self.head_stem, volume, size), h, w)
         return StereoOutput(disparity=final, multiscale=[ScalePrediction(stem, 1, "stem"),
                                                          ScalePrediction(final, 1, "hourglass")])
-
-
-# --- factories ------------------------------------------------------------------------------------
-_ARGS = {"backbone", "pretrained_backbone", "backbone_width", "feature_ch", "groups", "volume_ch"}
-
-
-def _build(disp_range, in_chans, defaults: dict, kwargs: dict) -> GwcTimm:
-    unknown = set(kwargs) - _ARGS
-    if unknown:
-        raise RsadaptError(f"gwc_timm: unknown argument(s) {', '.join(sorted(unknown))}")
-    return GwcTimm(disp_range=disp_range, in_chans=in_chans, **{**defaults, **kwargs})
-
-
-def gwc_timm(disp_range=(0, 64), in_chans: int = 3, **kwargs) -> GwcTimm:
-    """timm resnet18 backbone when timm is importable, else the built-in one."""
-    return _build(disp_range, in_chans, {}, kwargs)
-
-
-def gwc_timm_lite(disp_range=(0, 64), in_chans: int = 3, **kwargs) -> GwcTimm:
-    return _build(disp_range, in_chans, {"backbone": BUILTIN_BACKBONE, "backbone_width": 16, "feature_ch": 48,
-                                         "groups": 12, "volume_ch": 16}, kwargs)
-
-
-def gwc_timm_tiny(disp_range=(0, 64), in_chans: int = 3, **kwargs) -> GwcTimm:
-    return _build(disp_range, in_chans, {"backbone": BUILTIN_BACKBONE, "backbone_width": 8, "feature_ch": 16,
-                                         "groups": 4, "volume_ch": 8}, kwargs)

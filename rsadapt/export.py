@@ -12,13 +12,15 @@ one cannot take ``unfold`` with unknown sizes, which every cost volume here uses
 cannot go, this module steps in without touching the networks:
 
 - ``aten.cummax`` / ``aten.cummin`` (PASMNet's fill of invalid pixels) have no ONNX kernel: they are
-  decomposed into a log-depth scan of ``max``/``where`` (:func:`cumulative_extreme`), same values and
-  the same indices (ties → the later index) as torch;
-- oneDNN (mkldnn) is switched off while tracing, as its convolution has no fake-tensor kernel (CFNet).
+  translated into a log-depth scan of ``Pad``/``Slice``/``Where`` (:data:`TRANSLATIONS`; the same scan in
+  torch is :func:`cumulative_extreme`), same values and the same indices (ties → the later index);
+- the networks' CPU fast paths call oneDNN kernels directly, which have no fake-tensor kernel: tracing
+  runs with autograd on and oneDNN reported unavailable, so the portable path is what gets exported;
+- one eager run precedes tracing, so caches filled on first use hold real tensors, not tracing's fakes.
 
 Dynamic height and width are asked for where a network's Python code keeps sizes symbolic; a network
-that branches on a size (e.g. ``min(k, width)`` in a Python loop) is exported at the fixed ``--size``
-and onnxruntime then refuses any other size with an "invalid dimensions" error.
+that branches on its size in Python (:data:`FIXED_SIZE`: all four shipped ones) is exported at the
+fixed ``--size`` and onnxruntime then refuses any other size with an "invalid dimensions" error.
 """
 from __future__ import annotations
 

@@ -1,9 +1,13 @@
 """CPU inference benchmark of every registered architecture and variant.
 
 Prints, per (arch, size): parameters, median inference seconds (eval, ``torch.inference_mode``, after
-warm-up), megapixels per second, and peak memory of the forward pass. Each configuration runs in a
-fresh subprocess so that the peak resident set (``VmHWM`` of /proc/self/status) is its own:
-peak = VmHWM after the runs − VmRSS before the first forward (model and inputs already allocated).
+warm-up), megapixels per second, GFLOP of one forward and GFLOP/s, and peak memory of the forward
+pass. Each configuration runs in a fresh subprocess so that the peak resident set (``VmHWM`` of
+/proc/self/status) is its own: peak = VmHWM after the runs − VmRSS before the first forward (model and
+inputs already allocated). FLOPs are those of the convolutions and matrix products, counted by
+``torch.utils.flop_counter.FlopCounterMode`` in one extra, untimed forward after the timed ones
+(the oneDNN convolution ops the plugins call directly are given the same formula as ``aten.convolution``;
+a multiply-add is 2 FLOPs).
 
     python benchmarks/bench_models.py --threads 2 --sizes 256 512 --archs 'hmsmnet*'
     python benchmarks/bench_models.py --quick            # 256² only, one timed run
@@ -33,6 +37,45 @@ def bench_range(caps, requested):
     starting at 0 (what the adapter would run them with)."""
     dmin, dmax = requested or caps.default_range
     return (0, dmax - dmin) if (dmin < 0 and not caps.signed_range) else (dmin, dmax)
+
+
+_REGISTERED = []
+
+
+def register_onednn_flop_formulas() -> None:
+    """FlopCounterMode knows ``aten.convolution``; the plugins' inference paths call oneDNN's conv ops
+    directly (plain, fused with a pointwise op or a residual sum, transposed): count them alike."""
+    if _REGISTERED:
+        return
+    import torch
+    from torch.utils.flop_counter import conv_flop_count, register_flop_formula
+
+    def plain(x, w, *args, out_shape=None, **kwargs):
+        return conv_flop_count(list(x), list(w), list(out_shape))
+
+    def pointwise(x, second, third, *args, out_shape=None, **kwargs):
+        # .default(x, weight, bias, …); .binary(x, other, weight, bias, …): the weight has x's rank
+        weight = third if third is not None and len(third) == len(x) else second
+        return conv_flop_count(list(x), list(weight), list(out_shape))
+
+    def transposed(x, w, *args, out_shape=None, **kwargs):
+        return conv_flop_count(list(x), list(w), list(out_shape), transposed=True)
+
+    ops = torch.ops
+    register_flop_formula(ops.aten.mkldnn_convolution)(plain)
+    register_flop_formula(ops.mkldnn._convolution_pointwise)(pointwise)
+    register_flop_formula(ops.mkldnn._convolution_transpose_pointwise)(transposed)
+    _REGISTERED.append(True)
+
+
+def count_flops(model, left, right) -> int:
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    register_onednn_flop_formulas()
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(left, right)
+    return counter.get_total_flops()
 
 
 def worker(args) -> None:
@@ -65,8 +108,10 @@ def worker(args) -> None:
                 times.append(elapsed)
     assert out.disparity.shape[-2:] == (args.size, args.size)
     peak = proc_status_kib("VmHWM")
+    flops = count_flops(model, left, right)
     print(json.dumps({"arch": args.worker, "size": args.size, "params": params, "disp_range": list(disp_range),
-                      "seconds": statistics.median(times), "peak_mib": max(peak - rss_before, 0) / 1024}))
+                      "seconds": statistics.median(times), "peak_mib": max(peak - rss_before, 0) / 1024,
+                      "gflop": flops / 1e9, "gflop_per_s": flops / 1e9 / statistics.median(times)}))
 
 
 def main(argv=None) -> int:
@@ -105,7 +150,8 @@ def main(argv=None) -> int:
     if not args.json:
         print(f"# CPU, {args.threads} thread(s), torch inference_mode, median of {args.runs} run(s) "
               f"after {args.warmup} warm-up; peak = VmHWM − VmRSS before the forward")
-        print(f"{'arch':<20} {'params':>9} {'range':<12} {'size':>5} {'seconds':>9} {'Mpx/s':>7} {'peak MiB':>9}")
+        print(f"{'arch':<20} {'params':>9} {'range':<12} {'size':>5} {'seconds':>9} {'Mpx/s':>7} {'GFLOP':>7} "
+              f"{'GFLOP/s':>7} {'peak MiB':>9}")
     for name in names:
         for size in args.sizes:
             cmd = [sys.executable, __file__, "--worker", name, "--size", str(size), "--threads", str(args.threads),
@@ -127,7 +173,8 @@ def main(argv=None) -> int:
             if not args.json:
                 rng = f"[{row['disp_range'][0]},{row['disp_range'][1]})"
                 print(f"{name:<20} {row['params'] / 1e6:>8.2f}M {rng:<12} {size:>5} {row['seconds']:>9.3f} "
-                      f"{row['mpx_per_s']:>7.3f} {row['peak_mib']:>9.0f}", flush=True)
+                      f"{row['mpx_per_s']:>7.3f} {row['gflop']:>7.1f} {row['gflop_per_s']:>7.1f} "
+                      f"{row['peak_mib']:>9.0f}", flush=True)
     if args.json:
         print(json.dumps(rows, indent=2))
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .model_args import add_model_arguments, check_tile_arguments  # noqa: F401 - cmd_predict imports them here
+from .model_args import add_model_arguments, check_tile_arguments
 
 
 def register(sub) -> None:

@@ -10,8 +10,7 @@ import json
 import os
 import sys
 
-from ..predict.geometry import check_tile_arguments  # noqa: F401  (re-exported: cmd_eval checks --tile with it)
-from .cmd_eval import add_model_arguments
+from .model_args import add_model_arguments, check_tile_arguments
 
 
 def register(sub) -> None:

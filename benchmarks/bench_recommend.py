@@ -12,7 +12,9 @@
    against their EPE on the same centre crops: Spearman and pairwise agreement.
 
 Trained runs are reused from ``--work`` (delete it to retrain). Prints every number and writes
-``benchmarks/results/bench_recommend.json``.
+``benchmarks/results/bench_recommend.json``. The default 3 regions × 3 sensors at 300 steps cost about
+12 CPU-minutes on one thread (the nine trainings ~65 s each; they can run as parallel workers,
+``--train-shard I/K``, before the benchmark itself reuses them).
 """
 from __future__ import annotations
 
@@ -265,8 +267,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="2 regions x 2 sensors, 20 steps (a smoke run)")
     parser.add_argument("--work", default=str(ROOT / "runs" / "bench_recommend"))
     parser.add_argument("--regions", default="us-suburban,cn-dense,rural")
-    parser.add_argument("--sensors", default="wv3,gf7")
-    parser.add_argument("--steps", type=int, default=120)
+    parser.add_argument("--sensors", default="wv3,gf7,geoeye")
+    parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--crop", type=int, default=96)
     parser.add_argument("--train-pairs", type=int, default=24)

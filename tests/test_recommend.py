@@ -222,7 +222,7 @@ def test_verb_on_a_users_folder_writes_ranking_json_and_plot(tmp_path, capsys):
     _write_folder(tmp_path / "mine", TARGET, 3)
     out = tmp_path / "rec.json"
     code = main(["recommend", "--target", f"folder:{tmp_path / 'mine'}", "--candidates", OTHERS[0], SAME,
-                 "--max-pairs", "3", "--encoder", "none", "--json", str(out), "--plot", str(tmp_path / "rec.png"),
+                 "--max-pairs", "3", "--encoder", "none", "--json-out", str(out), "--plot", str(tmp_path / "rec.png"),
                  "--quiet"])
     text = capsys.readouterr().out
     assert code == 0
@@ -241,7 +241,7 @@ def test_verb_on_a_users_folder_writes_ranking_json_and_plot(tmp_path, capsys):
     (["--target", TARGET, "--zoo", "nosuch.tag"], "unknown zoo tag 'nosuch.tag'"),
     (["--target", TARGET, "--candidates", SAME, SAME], "given twice"),
     (["--target", TARGET, "--candidates", SAME, "--plot", "x.bmpx"], "unknown image type"),
-    (["--target", TARGET, "--candidates", SAME, "--json", "/nonexistent-dir/r.json"], "does not exist"),
+    (["--target", TARGET, "--candidates", SAME, "--json-out", "/nonexistent-dir/r.json"], "does not exist"),
     (["--target", TARGET, "--candidates", SAME, "--max-pairs", "0"], "--max-pairs 0"),
     (["--target", TARGET, "--candidates", SAME, "--weights", "height=2"], "'height=2' is not GROUP=W"),
     (["--target", TARGET, "--candidates", SAME, "--weights", "disparity=x"], "weight 'x' of disparity"),
@@ -260,7 +260,7 @@ def test_weights_select_the_groups_of_the_distance(tmp_path, capsys):
     out = tmp_path / "w.json"
     assert main(["recommend", "--target", TARGET, "--candidates", SAME, OTHERS[0], "--max-pairs", "2",
                  "--encoder", "none", "--weights", "disparity=1,radiometry=0,gradient=0,spectrum=0,objects=0",
-                 "--json", str(out), "--quiet"]) == 0
+                 "--json-out", str(out), "--quiet"]) == 0
     ranking = json.loads(out.read_text())["ranking"]
     assert all(r["distance"] == pytest.approx(r["groups"]["disparity"]) for r in ranking)
     capsys.readouterr()
@@ -269,7 +269,7 @@ def test_weights_select_the_groups_of_the_distance(tmp_path, capsys):
 def test_a_failed_run_leaves_an_existing_json_intact(tmp_path, capsys):
     out = tmp_path / "rec.json"
     out.write_text('{"keep": 1}')
-    assert main(["recommend", "--target", "nosuch:x", "--candidates", SAME, "--json", str(out)]) == 2
+    assert main(["recommend", "--target", "nosuch:x", "--candidates", SAME, "--json-out", str(out)]) == 2
     assert json.loads(out.read_text()) == {"keep": 1}
     capsys.readouterr()
 
@@ -279,3 +279,21 @@ def test_empty_candidate_list_in_the_api_is_an_error():
 
     with pytest.raises(RsadaptError, match="no candidate"):
         recommend_training_sets(TARGET, [])
+
+
+def test_json_means_stdout_as_in_every_verb_and_json_out_the_same_document(tmp_path, capsys):
+    argv = ["recommend", "--target", TARGET, "--candidates", SAME, OTHERS[0], "--max-pairs", "2", "--encoder", "none",
+            "--quiet"]
+    out = tmp_path / "rec.json"
+    assert main([*argv, "--json", "--json-out", str(out)]) == 0
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out)  # stdout is the JSON document alone, no table
+    assert printed == json.loads(out.read_text())
+    assert [r["name"] for r in printed["ranking"]] == [SAME, OTHERS[0]]
+    # the old spelling `--json OUT` still writes the file, with a deprecation warning
+    old = tmp_path / "old.json"
+    assert main([*argv, "--json", str(old)]) == 0
+    captured = capsys.readouterr()
+    assert "deprecated" in captured.err and json.loads(old.read_text())["ranking"] == printed["ranking"]
+    assert main([*argv, "--json", str(old), "--json-out", str(out)]) == 2
+    assert "give --json-out only" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 training set for an unlabelled target (no ground truth is read)."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from ..errors import RsadaptError
@@ -17,7 +18,10 @@ def register(sub) -> None:
                        help="rank zoo models (all of them, or these tags) by CE, census residual and range bounds")
     which.add_argument("--candidates", nargs="+", metavar="SPEC",
                        help="rank candidate training sets by their domain distance to the target")
-    p.add_argument("--json", metavar="OUT", help="write the ranking as JSON here")
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="OUT",
+                   help="print the ranking as JSON on stdout instead of the table (`--json OUT` is a deprecated "
+                        "spelling of --json-out OUT)")
+    p.add_argument("--json-out", metavar="OUT", help="write the ranking as JSON to OUT")
     p.add_argument("--plot", metavar="OUT", help="write a plot (.png/.svg/.pdf): distance vs score")
     p.add_argument("--max-pairs", type=int, default=8, help="pairs read per dataset (default 8)")
     p.add_argument("--crop", type=int, default=512,
@@ -70,7 +74,7 @@ def parse_weights(text: str | None) -> dict[str, float] | None:
 
 def run(args) -> int:
     from ..recommend import recommend_models, recommend_training_sets
-    from ..recommend.report import table, write_json, write_plot
+    from ..recommend.report import json_text, table, write_json, write_plot
 
     if args.max_pairs < 1:
         raise RsadaptError(f"--max-pairs {args.max_pairs} must be ≥ 1")
@@ -78,7 +82,17 @@ def run(args) -> int:
     if dmax <= dmin:
         raise RsadaptError(f"--search-range {dmin} {dmax}: DMAX must exceed DMIN")
     weights = parse_weights(args.weights)
-    _check_out(args.json, "--json")
+    print_json = args.json == "-"
+    json_out, json_flag = args.json_out, "--json-out"
+    if args.json not in (None, "-"):  # the same meaning of --json as every verb (see rsadapt eval)
+        from .common import deprecated_alias
+
+        if json_out:
+            raise RsadaptError(f"recommend: --json {args.json} and --json-out {json_out} both name a JSON file; "
+                               f"give --json-out only")
+        deprecated_alias(f"recommend --json {args.json}", f"--json-out {args.json}")
+        json_out, json_flag = args.json, "--json"
+    _check_out(json_out, json_flag)
     _check_out(args.plot, "--plot", PLOT_SUFFIXES)
     if args.zoo is not None:
         rec = recommend_models(args.target, args.zoo, max_pairs=args.max_pairs, crop=args.crop or None,
@@ -87,14 +101,18 @@ def run(args) -> int:
     else:
         rec = recommend_training_sets(args.target, args.candidates, max_pairs=args.max_pairs, encoder=args.encoder,
                                       weights=weights, search_range=(dmin, dmax), quiet=args.quiet)
-    print(f"target: {rec.target}" + (f"   encoder: {rec.encoder}" if rec.encoder else ""))
-    print(table(rec))
-    if args.json:
-        print(f"wrote {write_json(rec, args.json)}")
+    say = (lambda m: print(m, file=sys.stderr)) if print_json else print  # stdout holds only the JSON then
+    if print_json:
+        print(json_text(rec), end="")
+    else:
+        print(f"target: {rec.target}" + (f"   encoder: {rec.encoder}" if rec.encoder else ""))
+        print(table(rec))
+    if json_out:
+        say(f"wrote {write_json(rec, json_out)}")
     if args.plot:
         plot = write_plot(rec, args.plot)
         if plot is None:
-            print("rsadapt: warning: --plot needs matplotlib (pip install matplotlib); no plot written")
+            print("rsadapt: warning: --plot needs matplotlib (pip install matplotlib); no plot written", file=sys.stderr)
         else:
-            print(f"wrote {plot}")
+            say(f"wrote {plot}")
     return 0

@@ -53,10 +53,14 @@ def _atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
-def write_json(rec, path) -> Path:
+def json_text(rec) -> str:
     from ..evaluate import json_ready
 
-    text = json.dumps(json_ready(rec.to_dict()), indent=1) + "\n"
+    return json.dumps(json_ready(rec.to_dict()), indent=1) + "\n"
+
+
+def write_json(rec, path) -> Path:
+    text = json_text(rec)
     _atomic_write(Path(path), lambda p: p.write_text(text))
     return Path(path)
 

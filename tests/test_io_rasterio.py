@@ -281,3 +281,23 @@ def test_tifffile_extratags_carry_rpc_and_metadata(tmp_path):
     with rasterio.open(out) as ds:
         assert _same_rpc(ds.rpcs, _rpc()) and ds.tags()["SENSOR"] == "WV03" and ds.nodata == -999.0
         assert ds.crs.to_epsg() == 32617 and ds.transform == TRANSFORM
+
+
+def test_folder_dataset_pairs_gdal_formats(tmp_path):
+    """A user's folder of JPEG2000 / NITF pairs is a dataset like one of TIFFs (the folder reader lists every
+    format rsadapt.io reads)."""
+    import rsadapt
+
+    img = _image(3, "uint16")
+    src = _gdal_geotiff(tmp_path / "src.tif", img, nodata=0)
+    for view in ("left", "right"):
+        (tmp_path / "pairs" / view).mkdir(parents=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rasterio.shutil.copy(src, tmp_path / "pairs" / view / "a.ntf", driver="NITF")
+            rasterio.shutil.copy(src, tmp_path / "pairs" / view / "b.vrt", driver="VRT")
+        np.save(tmp_path / "pairs" / view / "cache.npy", np.zeros(3))  # not an image of the folder
+    ds = rsadapt.load_dataset(f"folder:{tmp_path / 'pairs'}")
+    assert len(ds) == 2
+    s = ds[0]
+    assert np.array_equal(s["left"].numpy().transpose(1, 2, 0), img.astype(np.float32))

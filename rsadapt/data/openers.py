@@ -8,9 +8,12 @@ import warnings
 from pathlib import Path
 
 from ..errors import RsadaptError
+from ..io._common import IMAGE_SUFFIXES, NUMPY_SUFFIXES
 from .base import PairRecord, StereoDataset, nodata_value, parse_band_selection
 
-IMAGE_EXTS = (".tif", ".tiff", ".png", ".jpg", ".jpeg", ".pfm")
+# every image file rsadapt.io reads (TIFF, PNG, JPEG, PFM and the GDAL formats: JPEG2000, NITF, VRT, ...),
+# but not .npy / .npz, which are caches as often as images in a user's folder
+IMAGE_EXTS = tuple(s for s in IMAGE_SUFFIXES if s not in NUMPY_SUFFIXES)
 US3D_CITIES = {"JAX": "Jacksonville", "OMA": "Omaha", "ATL": "Atlanta", "UCSD": "San Diego"}
 WHU_CITIES = {"KM": "Kunming", "QC": "Qichun", "YD": "Yingde", "SG": "Shaoguan", "WH": "Wuhan", "HY": "Hengyang"}
 METADATA_FILE = "rsadapt_metadata.json"

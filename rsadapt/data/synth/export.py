@@ -8,7 +8,7 @@ import numpy as np
 
 from ...utils import atomic_write_text
 from ..files import write_disparity_tiff, write_tiff
-from ..readers import METADATA_FILE
+from ..openers import METADATA_FILE
 from .generator import Realism, generate_pair
 from .presets import REGIONS
 

@@ -246,6 +246,8 @@ CASES = [
     ("predict-batch-dup-stems", P + ["--batch", "{w}/dup.txt", "--out-dir", "{w}/batch_out"], "stem", {}),
     ("predict-batch-bad-line", P + ["--batch", "{w}/pairs.txt", "--out-dir", "{w}/batch_out"], "pairs.txt:2", {}),
     ("predict-batch-empty", P + ["--batch", "{w}/scenes", "--out-dir", "{w}/batch_out"], "no pairs", {}),
+    ("predict-batch-binary-list", P + ["--batch", "{w}/L.tif", "--out-dir", "{w}/batch_out"],
+     "L.tif: not a readable text list", {}),
     ("predict-batch-with-out", P + ["--batch", "{w}/pairs.txt", "--out", "{w}/o.tif"], "--out-dir", {}),
     ("eval-json-under-file", ["eval", *TINY, "--dataset", "synth:rural:1:0?size=32", "--json-out", "{w}/afile/r.json"],
      "afile", {}),

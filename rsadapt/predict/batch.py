@@ -28,7 +28,12 @@ def _pairs_from_folder(folder: Path) -> list[tuple[Path, Path]]:
 
 def _pairs_from_list(list_file: Path) -> list[tuple[Path, Path]]:
     pairs = []
-    for number, line in enumerate(list_file.read_text().splitlines(), 1):
+    try:
+        text = list_file.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
+        raise RsadaptError(f"batch spec {list_file}: not a readable text list of 'LEFT RIGHT' lines ({reason})") from None
+    for number, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue

@@ -158,3 +158,19 @@ def test_cli_export_unknown_model_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "nonet" in err
     assert not (tmp_path / "x.onnx").exists()
+
+
+@pytest.mark.parametrize("fmt, checker", [("torchscript", "torchscript_max_difference"),
+                                          ("onnx", "onnx_max_difference")])
+def test_cli_export_refuses_a_file_off_by_more_than_the_tolerance_in_either_format(tmp_path, capsys, monkeypatch,
+                                                                                  fmt, checker):
+    from rsadapt import export
+
+    monkeypatch.setattr(export, checker, lambda *a, **k: {"48x64": 0.5})  # as if the trace had gone wrong
+    out = tmp_path / "model.out"
+    out.write_bytes(b"previous export")
+    code = main(["export", "--model", "hmsmnet_tiny", "--disp-range", "-8", "8", "--normalization", "image",
+                 "--size", "48", "64", "--static", "--format", fmt, "--out", str(out)])
+    errors = [l for l in capsys.readouterr().err.splitlines() if l.startswith("rsadapt: error:")]  # torch warns too
+    assert code == 2 and len(errors) == 1 and "0.5 px (> --tolerance 0.001)" in errors[0], errors
+    assert out.read_bytes() == b"previous export" and not list(tmp_path.glob(".*.tmp"))

@@ -301,3 +301,12 @@ def test_folder_dataset_pairs_gdal_formats(tmp_path):
     assert len(ds) == 2
     s = ds[0]
     assert np.array_equal(s["left"].numpy().transpose(1, 2, 0), img.astype(np.float32))
+
+
+def test_an_output_whose_folder_is_a_file_is_a_one_line_error(tmp_path):
+    from rsadapt.io import write_disparity_tiff
+
+    (tmp_path / "f").write_text("a file")
+    with pytest.raises(RsadaptError, match=r"cannot write output into .*f: it is a file, not a folder"):
+        write_disparity_tiff(tmp_path / "f" / "d.tif", np.zeros((8, 8), np.float32))
+    assert (tmp_path / "f").read_text() == "a file"

@@ -33,7 +33,7 @@ def run(args) -> int:
 
     from ..errors import RsadaptError
     from ..evaluate import resolve_model
-    from ..utils import check_output, make_temp_beside
+    from ..utils import check_output, make_temp_beside, output_error
 
     h, w = args.size
     if h < 8 or w < 8:
@@ -47,7 +47,10 @@ def run(args) -> int:
                           in_chans=args.in_chans, device="cpu")
     from .. import export
 
-    fd, tmp = make_temp_beside(args.out)  # the check runs on the new file; an old --out stays until it passes
+    try:
+        fd, tmp = make_temp_beside(args.out)  # the check runs on the new file; an old --out stays until it passes
+    except OSError as exc:
+        raise output_error(args.out, exc, what="--out") from None
     os.close(fd)
     try:
         if args.format == "onnx":
@@ -56,15 +59,20 @@ def run(args) -> int:
                 sizes = [(h, w)] + ([export.second_size(h, w)] if info["dynamic"] else [])
                 diffs = export.onnx_max_difference(tmp, model, sizes)
                 info["max_abs_diff_px"] = diffs
-                worst = max(diffs.values())
-                if not worst <= args.tolerance:
-                    raise RsadaptError(f"{args.model}: onnxruntime differs from torch by {worst:.3g} px (> --tolerance "
-                                       f"{args.tolerance}); not written to {args.out}")
         else:
             info = export.export_torchscript(model, tmp, height=h, width=w)
             if not args.no_check:
                 info["max_abs_diff_px"] = export.torchscript_max_difference(tmp, model, h, w)
-        os.replace(tmp, args.out)
+        if not args.no_check:  # one refusal for both formats: a file off by more than --tolerance is not written
+            worst = max(info["max_abs_diff_px"].values())
+            if not worst <= args.tolerance:
+                runtime = "onnxruntime" if args.format == "onnx" else "TorchScript"
+                raise RsadaptError(f"{args.model}: {runtime} differs from torch by {worst:.3g} px (> --tolerance "
+                                   f"{args.tolerance}); not written to {args.out}")
+        try:
+            os.replace(tmp, args.out)
+        except OSError as exc:
+            raise output_error(args.out, exc, what="--out") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

@@ -36,6 +36,9 @@ def suffix_of(path, allowed: tuple[str, ...] = IMAGE_SUFFIXES, what: str = "imag
 
 
 def output_path(path) -> Path:
+    """``path`` with its folder created (a one-line OutputError naming it when that is impossible)."""
+    from ..utils import ensure_folder
+
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    ensure_folder(p.parent)
     return p

@@ -96,7 +96,8 @@ def test_every_zoo_model_exports_and_onnxruntime_matches_torch(tmp_path, tag):
     card = json.loads(meta["rsadapt.card"])
     assert card["arch"] == model.arch and card["disp_range"] == list(model.disp_range)
     if not info["dynamic"]:  # a pinned size is refused at run time, never silently wrong
-        assert export.FIXED_SIZE.get(rsadapt.model_entry(model.arch).family) or info.get("note")
+        reason = export.FIXED_SIZE[rsadapt.model_entry(model.arch).family]  # every shipped family is listed
+        assert info["note"] == f"fixed size: {reason}"
         other = export.example_inputs(model, 80, 128)
         with pytest.raises(Exception, match="[Ii]nvalid dimensions|INVALID_ARGUMENT"):
             session.run(None, {"left": other[0].numpy(), "right": other[1].numpy()})

@@ -184,7 +184,7 @@ def test_jpeg2000_vrt_nitf(tmp_path):
                                                QUALITY="100", BLOCKXSIZE="32", BLOCKYSIZE="32")
         made["vrt"] = rasterio.shutil.copy(src, tmp_path / "s.vrt", driver="VRT")
         made["ntf"] = rasterio.shutil.copy(src, tmp_path / "s.ntf", driver="NITF")
-    assert "jp2" in made or "JP2OpenJPEG" not in drivers
+    assert "JP2OpenJPEG" in drivers  # rasterio's wheels ship OpenJPEG: JPEG2000 is tested, never skipped silently
     for ext in made:
         path = tmp_path / f"s.{ext}"
         assert np.array_equal(read_image(path), img), ext

@@ -243,6 +243,7 @@ def test_verb_on_a_users_folder_writes_ranking_json_and_plot(tmp_path, capsys):
     (["--target", TARGET, "--candidates", SAME, "--plot", "x.bmpx"], "unknown image type"),
     (["--target", TARGET, "--candidates", SAME, "--json-out", "/nonexistent-dir/r.json"], "does not exist"),
     (["--target", TARGET, "--candidates", SAME, "--max-pairs", "0"], "--max-pairs 0"),
+    (["--target", TARGET, "--zoo", "--crop", "-5"], "--crop -5 must be ≥ 0"),
     (["--target", TARGET, "--candidates", SAME, "--weights", "height=2"], "'height=2' is not GROUP=W"),
     (["--target", TARGET, "--candidates", SAME, "--weights", "disparity=x"], "weight 'x' of disparity"),
 ])

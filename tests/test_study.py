@@ -157,6 +157,15 @@ def test_tiny_end_to_end_study_trains_evaluates_and_reuses_runs(tmp_path, capsys
 
     summary2 = run_study(path, out, train_fn=no_training)
     assert [c["value"] for c in summary2["cells"]] == [c["value"] for c in summary["cells"]]
+    # a CE cache made with other settings is recomputed (the evaluations stay cached: the model is then
+    # loaded for the CE alone — this used to reach model_scores(None) and fail)
+    study["predict"] = {"max_pairs": 2}
+    path.write_text(json.dumps(study))
+    summary3 = run_study(path, out, train_fn=no_training)
+    assert [c["value"] for c in summary3["cells"]] == [c["value"] for c in summary["cells"]]
+    assert all(math.isfinite(r["ce"]) for r in summary3["predicted"])
+    ce_files = sorted(out.rglob("*.ce.json"))
+    assert ce_files and all(json.loads(f.read_text())["max_pairs"] == 2 for f in ce_files)
 
 
 def test_zoo_model_rows_take_their_training_domain_from_the_card(tmp_path):

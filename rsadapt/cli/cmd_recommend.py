@@ -78,6 +78,8 @@ def run(args) -> int:
 
     if args.max_pairs < 1:
         raise RsadaptError(f"--max-pairs {args.max_pairs} must be ≥ 1")
+    if args.crop < 0:
+        raise RsadaptError(f"--crop {args.crop} must be ≥ 0 (0: whole images)")
     dmin, dmax = args.search_range
     if dmax <= dmin:
         raise RsadaptError(f"--search-range {dmin} {dmax}: DMAX must exceed DMIN")

@@ -49,18 +49,26 @@ def parse_predict(value: Any, where: str) -> PredictConfig:
     return PredictConfig(value.get("distance", True), value.get("ce", True), pairs)
 
 
-def model_ce(model, spec: str, cache: Path, max_pairs: int) -> float:
-    """CE of ``model`` on the test set ``spec`` (first ``max_pairs`` pairs, whole images), cached in ``cache``."""
+def model_ce(get_model, spec: str, cache: Path, max_pairs: int) -> float:
+    """CE on the test set ``spec`` (first ``max_pairs`` pairs, whole images) of the model ``get_model()``
+    returns (called only when ``cache`` does not hold this spec and pair count), cached in ``cache``."""
+    from ..errors import RsadaptError
+    from ..jsonfile import read_json
+    from ..utils import atomic_write_text
+
     if cache.is_file():
-        cached = json.loads(cache.read_text())
-        if cached.get("spec") == spec and cached.get("max_pairs") == max_pairs:
+        try:
+            cached = read_json(cache, require_object=True)
+        except RsadaptError:  # a damaged cache is recomputed
+            cached = {}
+        if cached.get("spec") == spec and cached.get("max_pairs") == max_pairs and "ce" in cached:
             return float(cached["ce"])
     from ..api import load_dataset
     from ..recommend import model_scores
 
-    ce = model_scores(model, load_dataset(spec, gt=False), max_pairs=max_pairs, crop=None)["ce"]
+    ce = model_scores(get_model(), load_dataset(spec, gt=False), max_pairs=max_pairs, crop=None)["ce"]
     cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps({"spec": spec, "max_pairs": max_pairs, "ce": ce}))
+    atomic_write_text(cache, json.dumps({"spec": spec, "max_pairs": max_pairs, "ce": ce}))
     return ce
 
 

@@ -92,11 +92,16 @@ def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *
             cache.write_text(json.dumps({"spec": t.spec, "max_samples": cfg.max_samples, "result": entry}, indent=1))
             out[t.name] = entry
     if cfg.predict.ce:
+        loaded = [model]
+
+        def get_model():  # loaded once, and only when some CE is not cached for these settings
+            if loaded[0] is None:
+                loaded[0] = resolve_model(model_spec)
+            return loaded[0]
+
         for t in cfg.test_sets:
             cache = evals_dir / key / f"{_safe(t.name)}.ce.json"
-            if model is None and not cache.is_file():
-                model = resolve_model(model_spec)
-            out[t.name] = {**out[t.name], "ce": model_ce(model, t.spec, cache, cfg.predict.max_pairs)}
+            out[t.name] = {**out[t.name], "ce": model_ce(get_model, t.spec, cache, cfg.predict.max_pairs)}
     return out
 
 

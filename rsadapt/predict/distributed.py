@@ -460,16 +460,13 @@ def _merge(job: SceneJob, bands, parts: Path, settings: RunSettings, model, ledg
     products = [name for name, _ in o.items()]
     maps = {(i, p): np.load(_band_file(parts, i, p), mmap_mode="r") for i in range(len(bands)) for p in products}
 
-    def rows_of(y0: int, y1: int) -> dict[str, np.ndarray]:
-        out = {}
-        for p in products:
-            pieces = []
-            for i, (b0, b1) in enumerate(bands):
-                lo, hi = max(y0, b0), min(y1, b1)
-                if lo < hi:
-                    pieces.append(np.asarray(maps[(i, p)][lo - b0:hi - b0]))
-            out[p] = np.concatenate(pieces, axis=0)
-        return out
+    def rows_of(y0: int, y1: int, product: str) -> np.ndarray:
+        pieces = []
+        for i, (b0, b1) in enumerate(bands):
+            lo, hi = max(y0, b0), min(y1, b1)
+            if lo < hi:
+                pieces.append(np.asarray(maps[(i, product)][lo - b0:hi - b0]))
+        return np.concatenate(pieces, axis=0)
 
     write_products(o, rows_of, h, w, job.left, job.right)
     del maps

@@ -14,7 +14,7 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -169,12 +169,14 @@ def finish_rows(sums: dict[str, np.ndarray], left_rows: np.ndarray, right_rows: 
     come from :func:`rsadapt.predict.confidence.lr_products`. Row-local: any banding gives the same bits.
     ``right_rows`` (the right image's rows) is needed only with a right view."""
     wts = sums["weights"]
+    lr = "confidence" in spec.products or "validity" in spec.products
+    wanted = {"left"} | ({"right"} if lr or "disp_right" in spec.products else set())
     left_has = data_mask(left_rows, spec.left_nodata)
-    right_has = data_mask(right_rows, spec.right_nodata) if right_rows is not None else None
+    right_has = data_mask(right_rows, spec.right_nodata) if "right" in wanted else None
     out: dict[str, np.ndarray] = {}
     views = {}
     for view, has_data in (("left", left_has), ("right", right_has)):
-        if view not in sums:
+        if view not in sums or view not in wanted:
             continue
         with np.errstate(invalid="ignore", divide="ignore"):
             d = sums[view] / wts
@@ -182,7 +184,7 @@ def finish_rows(sums: dict[str, np.ndarray], left_rows: np.ndarray, right_rows: 
         views[view] = np.where(bad, np.nan, d).astype(np.float32)
         d[bad] = OUTPUT_NODATA
         out["disp" if view == "left" else "disp_right"] = d.astype(np.float32, copy=False)
-    if "confidence" in spec.products or "validity" in spec.products:
+    if lr:
         net_conf = None
         if "confidence" in sums:
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -225,9 +227,10 @@ def write_tiled_tiff(path: Path, tiles: Iterator[np.ndarray], height: int, width
 
 
 def tiles_of(rows_of, product: str, height: int, width: int, dtype) -> Iterator[np.ndarray]:
-    """Row-major 256×256 tiles of one product; ``rows_of(y0, y1)`` returns ``{product: rows}``."""
+    """Row-major 256×256 tiles of one product; ``rows_of(y0, y1, product)`` returns that product's rows
+    (each output file is written in its own pass, so a pass computes and reads only what its product needs)."""
     for y0, y1 in row_bands(height, WRITE_TILE):
-        rows = rows_of(y0, y1)[product]
+        rows = rows_of(y0, y1, product)
         for x0 in range(0, width, WRITE_TILE):
             yield np.ascontiguousarray(rows[:, x0:x0 + WRITE_TILE], dtype=dtype)
 
@@ -319,9 +322,11 @@ def predict_scene(model, left_path, right_path, out_path, *, right_out=None, con
                       right_nodata=right_nodata, want_confidence=outputs.needs_lr)
             acc.finish()
 
-            def rows_of(y0, y1):
+            def rows_of(y0, y1, product):
+                needs_right = outputs.needs_right and product != "disp"
                 return finish_rows(acc.sums(y0, y1), read_rows(left, y0, y1),
-                                   read_rows(right, y0, y1) if outputs.needs_right else None, spec)
+                                   read_rows(right, y0, y1) if needs_right else None,
+                                   replace(spec, products=(product,)))[product]
 
             write_products(outputs, rows_of, h, w, left_path, right_path)
         finally:

@@ -108,10 +108,3 @@ def lr_products(d_left: np.ndarray, d_right: np.ndarray, left_valid: np.ndarray,
     confidence[~left_valid] = np.nan
     return validity, confidence
 
-
-def describe_bits(validity: np.ndarray) -> dict[str, float]:
-    """Fraction of pixels with each bit set, and of valid (0) pixels."""
-    n = max(validity.size, 1)
-    out = {name: float(np.count_nonzero(validity & bit)) / n for name, bit in BITS.items()}
-    out["valid"] = float(np.count_nonzero(validity == 0)) / n
-    return out

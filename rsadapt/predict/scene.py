@@ -14,7 +14,7 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -159,7 +159,6 @@ class ProductSpec:
     left_nodata: float | None = None
     right_nodata: float | None = None
     lr_threshold: float = 1.0
-    extra: dict = field(default_factory=dict)
 
 
 def finish_rows(sums: dict[str, np.ndarray], left_rows: np.ndarray, right_rows: np.ndarray | None,

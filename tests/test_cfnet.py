@@ -235,3 +235,90 @@ def test_single_output_and_residual_convs_match_conv3d(channels, depth, bias):
         summed = blocks.conv3d(x, w4, None, (1, 1, 1), (1, 1, 1), add=residual)
     assert torch.allclose(one, F.conv3d(x, w1, b, 1, 1), atol=1e-4)
     assert torch.allclose(summed, F.conv3d(x, w4, None, 1, 1) + residual, atol=1e-4)
+
+
+def test_mish_inference_path_equals_f_mish_in_every_layout(monkeypatch):
+    """The chunked x − 2x/((1+eˣ)²+1) Mish against PyTorch's own, over several chunks (a short last
+    one), channels-last volumes, the fused residual sum and values whose exponential overflows."""
+    from rsadapt_cfnet import blocks
+
+    monkeypatch.setattr(blocks, "_CHUNK_PER_THREAD", 97)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(2, 5, 3, 7, 11, generator=g) * 6
+    x.view(-1)[:4] = torch.tensor([100.0, -100.0, 0.0, 89.0])  # e^100 overflows float32
+    add = torch.randn(x.shape, generator=g)
+    for layout in (torch.contiguous_format, torch.channels_last_3d):
+        xl, al = x.contiguous(memory_format=layout), add.contiguous(memory_format=layout)
+        with torch.inference_mode():
+            plain = blocks.mish(xl)
+            summed = blocks.mish(xl.clone(), add=al)
+        assert torch.equal(xl, x)  # not in place unless asked
+        assert plain.stride() == xl.stride()
+        assert torch.allclose(plain, F.mish(x), atol=2e-6, rtol=0)
+        assert torch.allclose(summed, F.mish(x + add), atol=2e-6, rtol=0)
+        assert float(plain.reshape(-1)[0]) == 100.0 and abs(float(plain.reshape(-1)[1])) < 1e-30
+
+
+def test_cascade_volume_by_row_gather_matches_its_definition(monkeypatch):
+    """The inference cascade volume (rows gathered from a pixel table, group means as a matrix
+    product over runs of pixels) against the definition per pixel: group-wise correlation with the
+    right pixel x − s, the left concat features, the right ones at x − s, then s; zero where x − s
+    leaves the image. Runs of 5 pixels split every image row."""
+    monkeypatch.setattr(cost, "_CHUNK_BYTES", 5 * 4 * 8 // max(1, torch.get_num_threads()))
+    g = torch.Generator().manual_seed(5)
+    b, c, cc, groups, h, w, n = 2, 8, 3, 2, 3, 7, 4
+    left = {"gw3": torch.randn(b, c, h, w, generator=g), "concat3": torch.randn(b, cc, h, w, generator=g)}
+    right = {"gw3": torch.randn(b, c, h, w, generator=g), "concat3": torch.randn(b, cc, h, w, generator=g)}
+    samples = torch.randint(-4, 9, (b, n, h, w), generator=g).float()
+    with torch.inference_mode():
+        volume = cost.cascade_volume(left, right, 3, samples, groups, bilinear=False)
+    assert volume.shape == (b, groups + 2 * cc + 1, n, h, w)
+    assert volume.is_contiguous(memory_format=torch.channels_last_3d)
+    outside = 0
+    for i in range(b):
+        for k in range(n):
+            for y in range(h):
+                for x in range(w):
+                    s = int(samples[i, k, y, x])
+                    got = volume[i, :, k, y, x]
+                    assert torch.equal(got[groups:groups + cc], left["concat3"][i, :, y, x])
+                    assert float(got[-1]) == s
+                    if 0 <= x - s < w:
+                        prod = left["gw3"][i, :, y, x] * right["gw3"][i, :, y, x - s]
+                        assert torch.allclose(got[:groups], prod.view(groups, -1).mean(1), atol=1e-6)
+                        assert torch.equal(got[groups + cc:-1], right["concat3"][i, :, y, x - s])
+                    else:
+                        outside += 1
+                        assert not got[:groups].any() and not got[groups + cc:-1].any()
+    assert outside > 10
+    with torch.enable_grad():  # the training path (grid sampling) gives the same volume
+        assert torch.allclose(cost.cascade_volume(left, right, 3, samples, groups, bilinear=False), volume, atol=1e-6)
+
+
+def test_upconv_phase_kernels_equal_upsample_then_conv():
+    """Inference upconv (four 2×2 phase kernels on the coarse map, interleaved) against nearest ×2
+    upsampling then the 3×3 conv + BN + Mish, on an odd-sized batch; its cached kernels follow a
+    weight change."""
+    from rsadapt_cfnet.blocks import _upconv
+
+    torch.manual_seed(6)
+    up = _upconv(6, 5).eval()
+    bn = up[1][1]
+    with torch.no_grad():
+        bn.running_mean.normal_()
+        bn.running_var.uniform_(0.5, 2.0)
+        bn.weight.normal_()
+    x = torch.randn(2, 6, 5, 9)
+
+    def reference():
+        with torch.no_grad():
+            return F.mish(bn(F.conv2d(F.interpolate(x, scale_factor=2, mode="nearest"), up[1][0].weight, None, 1, 1)))
+
+    with torch.inference_mode():
+        fast = up(x)
+    assert fast.shape == (2, 5, 10, 18) and torch.allclose(fast, reference(), atol=1e-5)
+    with torch.no_grad():
+        up[1][0].weight.mul_(-1)
+    with torch.inference_mode():
+        flipped = up(x)
+    assert (flipped - fast).abs().max() > 0.1 and torch.allclose(flipped, reference(), atol=1e-5)

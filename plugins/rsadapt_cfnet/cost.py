@@ -84,6 +84,8 @@ def warp_right(right: torch.Tensor, samples: torch.Tensor, bilinear: bool) -> to
 def cascade_volume(left: dict, right: dict, level: int, samples: torch.Tensor, groups: int,
                    bilinear: bool) -> torch.Tensor:
     """[group-wise correlation, concat(left, warped right), sample values] over per-pixel samples."""
+    if not bilinear and not torch.is_grad_enabled():
+        return _cascade_volume_gathered(left, right, level, samples, groups)
     gl, gr = left[f"gw{level}"], right[f"gw{level}"]
     b, c, h, w = gl.shape
     n = samples.shape[1]
@@ -96,6 +98,63 @@ def cascade_volume(left: dict, right: dict, level: int, samples: torch.Tensor, g
     cl, cr = left[f"concat{level}"], right[f"concat{level}"]
     cat_left = cl.unsqueeze(2).expand(-1, -1, n, -1, -1)
     return torch.cat((gwc, cat_left, warp_right(cr, samples, bilinear), samples.unsqueeze(1)), 1)
+
+
+def _pixel_rows(features: torch.Tensor) -> torch.Tensor:
+    """B×C×H×W → (B·H·W + 1)×C: one row of channels per pixel, then a row of zeros."""
+    b, c, h, w = features.shape
+    rows = features.new_empty(b * h * w + 1, c)
+    rows[:-1].view(b, h, w, c).copy_(features.permute(0, 2, 3, 1))
+    rows[-1].zero_()
+    return rows
+
+
+def _group_mean_matrix(channels: int, groups: int, like: torch.Tensor) -> torch.Tensor:
+    """C×G matrix averaging each group's consecutive channels (row c has 1/(C/G) in column c // (C/G))."""
+    per = channels // groups
+    owner = torch.arange(channels, device=like.device) // per
+    return (owner[:, None] == torch.arange(groups, device=like.device)[None, :]).to(like.dtype) / per
+
+
+_CHUNK_BYTES = 1 << 19  # bytes of gathered rows per thread and pass: the gather, product and group mean stay in L2
+
+
+def _cascade_volume_gathered(left: dict, right: dict, level: int, samples: torch.Tensor, groups: int):
+    """:func:`cascade_volume` of whole-pixel samples without autograd, equal to it within float noise
+    (another summation order in the group mean). Each right pixel x − s is a row gathered from a
+    pixels × channels table (``index_select``, a row copy; out-of-image samples read a zero row)
+    instead of a grid sample, and the volume is written channels-last (B×N×H×W×C in memory), the
+    layout the 3D convs take, so no concatenation or layout copy follows. The group-wise part runs
+    over cache-sized runs of pixels: gather, product with the left features, group mean as a product
+    with a C×G averaging matrix (a reduction over 4–8 innermost elements is slow), written into the
+    volume — 2.5–3× faster than streaming the B×C×N×H×W product through memory."""
+    gl, gr = left[f"gw{level}"], right[f"gw{level}"]
+    cl, cr = left[f"concat{level}"], right[f"concat{level}"]
+    b, c, h, w = gl.shape
+    n, cc, hw = samples.shape[1], cl.shape[1], h * w
+    xs = torch.arange(w, device=samples.device).view(1, 1, 1, w)
+    src = xs - samples.to(torch.long)
+    pixel = (torch.arange(b * h, device=samples.device) * w).view(b, 1, h, 1) + src
+    index = torch.where((src >= 0) & (src < w), pixel, b * hw)  # B×N×H×W rows; the zero row outside
+    out = gl.new_empty(b, n, h, w, groups + 2 * cc + 1)
+    flat_out = out.view(b, n, hw, -1)
+    right_rows, left_rows = _pixel_rows(gr), gl.permute(0, 2, 3, 1).reshape(b, hw, c)
+    mean = _group_mean_matrix(c, groups, gl)
+    run = min(hw, max(1, _CHUNK_BYTES * max(1, torch.get_num_threads()) // (4 * c)))
+    buffer, grouped = gl.new_empty(run, c), gl.new_empty(run, groups)
+    for i in range(b):
+        for k in range(n):
+            plane = index[i, k].view(-1)
+            for start in range(0, hw, run):
+                stop = min(start + run, hw)
+                part = torch.index_select(right_rows, 0, plane[start:stop], out=buffer[:stop - start])
+                part.mul_(left_rows[i, start:stop])
+                torch.mm(part, mean, out=grouped[:stop - start])
+                flat_out[i, k, start:stop, :groups] = grouped[:stop - start]
+    out[..., groups:groups + cc] = cl.permute(0, 2, 3, 1).unsqueeze(1)
+    out[..., groups + cc:groups + 2 * cc] = torch.index_select(_pixel_rows(cr), 0, index.view(-1)).view(b, n, h, w, cc)
+    out[..., -1] = samples
+    return out.permute(0, 4, 1, 2, 3)
 
 
 def regress_grid(logits: torch.Tensor, first: int):

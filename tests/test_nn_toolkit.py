@@ -108,3 +108,20 @@ def test_the_builder_checks_options_inputs_and_refits_bands_on_load(variants):
     bad = {**rgb.state_dict(), "head.weight": torch.zeros(1, 3, 1, 1)}
     with pytest.raises(RsadaptError, match=r"w.pth: weights do not fit _Matcher: 1 mis-shaped \(first: head.weight"):
         load_weights(gray, {"model": bad}, "w.pth")
+
+
+@pytest.mark.parametrize("padding,layout", [((1, 1, 1), torch.channels_last_3d), ((0, 1, 1), torch.contiguous_format),
+                                            ((1, 0, 2), torch.channels_last_3d)])
+def test_single_output_conv3d_is_conv3d_to_one_channel(padding, layout):
+    """Per-plane 2D taps summed along the candidate axis give F.conv3d's one-channel output, its
+    depth included when the depth padding is 0, for either memory layout, batch > 1, with a bias."""
+    from rsadapt.nn import single_output_conv3d
+
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(2, 5, 6, 9, 11, generator=g).contiguous(memory_format=layout)
+    weight, bias = torch.randn(1, 5, 3, 3, 3, generator=g), torch.randn(1, generator=g)
+    with torch.inference_mode():
+        got = single_output_conv3d(x, weight, bias, padding)
+    want = torch.nn.functional.conv3d(x, weight, bias, 1, padding)
+    assert got.shape == want.shape and torch.allclose(got, want, atol=1e-5)
+    assert float(want.abs().mean()) > 0.5

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rsadapt.nn import single_output_conv3d
+
 
 def _onednn(x: torch.Tensor) -> bool:
     return x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
@@ -28,7 +30,7 @@ def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, add: to
         x = x.contiguous(memory_format=cl)
         if not torch.is_grad_enabled():
             if weight.shape[0] == 1 and add is None and tuple(stride) == (1, 1, 1):
-                return _single_output_conv3d(x, weight, bias, padding)
+                return single_output_conv3d(x, weight, bias, padding)
             if add is not None:
                 return torch.ops.mkldnn._convolution_pointwise.binary(
                     x, add.contiguous(memory_format=cl), weight.contiguous(memory_format=cl), bias, list(padding),
@@ -38,26 +40,6 @@ def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, add: to
     else:
         out = F.conv3d(x, weight, bias, stride, padding)
     return out if add is None else out + add
-
-
-def _single_output_conv3d(x: torch.Tensor, weight: torch.Tensor, bias, padding) -> torch.Tensor:
-    """Stride-1 3D conv to one channel: each candidate plane goes through one 2D conv whose kD
-    outputs are the kernel's depth taps, and output plane d sums tap k of plane d + k − pad.
-    Float-noise equal to the 3D conv (another summation order)."""
-    b, c, d, h, w = x.shape
-    kd, pd = weight.shape[2], padding[0]
-    planes = x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w)  # a view of the channels-last volume
-    taps = F.conv2d(planes, weight[0].transpose(0, 1), None, 1, list(padding[1:]))
-    taps = taps.view(b, d, kd, *taps.shape[-2:])
-    out_d = d + 2 * pd - kd + 1
-    out = taps.new_zeros(b, out_d, *taps.shape[-2:])
-    for k in range(kd):  # kD (3) slice additions
-        lo, hi = max(0, pd - k), min(out_d, d + pd - k)
-        if lo < hi:
-            out[:, lo:hi] += taps[:, lo + k - pd:hi + k - pd, k]
-    if bias is not None:
-        out += bias[0]
-    return out.unsqueeze(1)
 
 
 def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, output_padding) -> torch.Tensor:

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rsadapt.nn import single_output_conv3d
+
 # The authors' Keras code uses LeakyReLU(0.2) in the 3D part, ReLU in the 2D features, and Keras's
 # default LeakyReLU (slope 0.3) in the refinement.
 LEAKY_SLOPE = 0.2
@@ -234,8 +236,9 @@ class DisparityRegression(nn.Module):
                              persistent=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        if _onednn_inference(volume):
-            cost = fused_conv(volume, self.conv, self.conv.weight, self.conv.bias, None, 0.0).squeeze(1)
+        if _onednn_inference(volume):  # one output channel: per-plane 2D taps (rsadapt.nn)
+            cost = single_output_conv3d(volume.contiguous(memory_format=torch.channels_last_3d), self.conv.weight,
+                                        self.conv.bias, self.conv.padding).squeeze(1)
         else:
             cost = self.conv(volume).squeeze(1)  # B×D×H×W
         prob = torch.softmax(-cost, dim=1)

@@ -117,3 +117,28 @@ def test_fused_inference_matches_reference_ops_and_follows_weight_changes():
     other = hmsmnet_tiny(disp_range=(-32, 16))
     model.load_state_dict(other.state_dict())
     assert (both() - before).abs().max() > 1e-2
+
+
+def test_attention_fusion_inference_never_writes_the_upsampled_volume_yet_equals_the_definition():
+    """α·up + (1 − α)·fine with α = σ(MLP(mean(up + fine))), up the nearest ×2 of the coarse volume,
+    computed here from its definition; the inference path (broadcast over 2×2×2 blocks) gives it for
+    either layout, and a fine volume that is not exactly twice the coarse one takes the general path."""
+    from rsadapt_hmsmnet.blocks import AttentionFusion
+
+    torch.manual_seed(3)
+    fusion = AttentionFusion(4)
+    for layout in (torch.contiguous_format, torch.channels_last_3d):
+        for fine_shape in ((2, 4, 6, 10, 14), (2, 4, 5, 10, 14)):
+            coarse = torch.randn(2, 4, 3, 5, 7).contiguous(memory_format=layout)
+            fine = torch.randn(fine_shape).contiguous(memory_format=layout)
+            idx = [torch.arange(n) * m // n  # nearest: floor(i · in / out)
+                   for n, m in zip(fine_shape[2:], (3, 5, 7))]
+            up = coarse[:, :, idx[0]][:, :, :, idx[1]][:, :, :, :, idx[2]]
+            with torch.no_grad():
+                pooled = (up + fine).mean(dim=(2, 3, 4))
+                alpha = torch.sigmoid(fusion.fc2(torch.relu(fusion.fc1(pooled))))[:, :, None, None, None]
+                want = alpha * up + (1 - alpha) * fine
+            with torch.inference_mode():
+                got = fusion(coarse, fine)
+            assert got.shape == fine.shape and torch.allclose(got, want, atol=1e-6)
+            assert float((alpha - 0.5).abs().max()) > 1e-3  # a real weighting, not one half everywhere

@@ -219,10 +219,24 @@ class AttentionFusion(nn.Module):
         self.fc2 = nn.Linear(hidden, channels)
 
     def forward(self, coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+        if _onednn_inference(fine) and tuple(fine.shape[-3:]) == tuple(2 * n for n in coarse.shape[-3:]):
+            return self._fused_doubling(coarse, fine)
         up = F.interpolate(coarse, size=fine.shape[-3:], mode="nearest")
         squeeze = (up + fine).mean(dim=(2, 3, 4))
         alpha = torch.sigmoid(self.fc2(F.relu(self.fc1(squeeze))))[:, :, None, None, None]
         return fine + alpha * (up - fine)  # = α·up + (1 − α)·fine, one fewer full-size product
+
+    def _fused_doubling(self, coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+        """Inference when ``fine`` is exactly twice ``coarse`` in D, H and W: the upsampled volume is
+        never written. Nearest ×2 repeats each coarse value 8 times, so the pooled mean of the sum is
+        mean(fine) + mean(coarse), and α·up is added as a broadcast over the 2×2×2 blocks of a view of
+        (1 − α)·fine — 3 full-size passes instead of about 12; equal within float noise."""
+        b, c, d, h, w = coarse.shape
+        squeeze = fine.mean(dim=(2, 3, 4)) + coarse.mean(dim=(2, 3, 4))
+        alpha = torch.sigmoid(self.fc2(F.relu(self.fc1(squeeze))))[:, :, None, None, None]
+        out = fine * (1 - alpha)
+        out.view(b, c, d, 2, h, 2, w, 2).add_((alpha * coarse)[:, :, :, None, :, None, :, None])
+        return out
 
 
 class DisparityRegression(nn.Module):

@@ -71,8 +71,9 @@ def mish(x: torch.Tensor, inplace: bool = False, add: torch.Tensor | None = None
     the same passes). Without autograd it is computed as x − 2x / ((1 + eˣ)² + 1): one exponential
     and three cheap passes, equal to ``F.mish`` within 2e-6 absolute; eˣ overflowing gives x exactly.
     The passes run over cache-sized chunks (128 K elements per thread) with one small scratch buffer
-    instead of a full-size temporary: 3–4× faster than whole-tensor passes (which stream every pass
-    through memory) and than ``F.mish`` (whose log1p and tanh dominate), the same numbers. Chunks much
+    instead of a full-size temporary: 2–3× faster than whole-tensor passes (which stream every pass
+    through memory), than ``F.mish`` (whose log1p and tanh dominate) and than ``torch.compile`` of the
+    formula (``benchmarks/bench_mish.py``), the same numbers. Chunks much
     smaller than that lose with several threads: each pass is a parallel region whose join then costs
     more than the cache saves, worst on a busy machine. ``inplace`` (and ``add``) overwrite ``x``."""
     if torch.is_grad_enabled() and (x.requires_grad or (add is not None and add.requires_grad)):

@@ -247,8 +247,9 @@ def export_onnx(model, out: str | Path, *, height: int, width: int, dynamic: boo
             except Exception as exc:  # noqa: BLE001
                 raise RsadaptError(f"{model.arch}: cannot be exported to ONNX: {_first_line(exc)}") from None
     out = Path(out)
-    program.save(str(out), external_data=False)
-    _write_metadata(out, model, height, width, is_dynamic)
+    program.model.metadata_props.clear()
+    program.model.metadata_props.update(_metadata(model, height, width, is_dynamic))
+    program.save(str(out), external_data=False)  # one write, the metadata inside
     return {"out": str(out), "format": "onnx", "arch": model.arch, "tag": model.card.tag,
             "dynamic": is_dynamic, "size": [height, width], "opset": OPSET,
             "export_s": round(time.perf_counter() - start, 1), **({"note": note} if note else {})}
@@ -259,25 +260,16 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {lines[0] if lines else ''}"
 
 
-def _write_metadata(path: Path, model, height: int, width: int, dynamic: bool) -> None:
+def _metadata(model, height: int, width: int, dynamic: bool) -> dict[str, str]:
     """The card and the I/O contract as ONNX metadata (``rsadapt.card``, ``rsadapt.io``)."""
-    import onnx
-
-    proto = onnx.load(str(path))
-    card = model.card.to_dict()
-    meta = {
-        "rsadapt.card": json.dumps(card, default=str),
+    return {
+        "rsadapt.card": json.dumps(model.card.to_dict(), default=str),
         "rsadapt.io": json.dumps({"inputs": "left, right: float32 Bx{c}xHxW raw band values".format(c=model.in_chans),
                                   "outputs": "disparity: float32 Bx1xHxW left-view signed px (x_right = x - d); "
                                              "valid: bool Bx1xHxW left pixel holds data",
                                   "disp_range": list(model.disp_range), "dynamic_hw": dynamic,
                                   "size": [height, width]}),
     }
-    del proto.metadata_props[:]
-    for key, value in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
-    onnx.save(proto, str(path))
 
 
 def onnx_max_difference(path: str | Path, model, sizes, nodata: float | None = None) -> dict[str, float]:

@@ -203,6 +203,20 @@ def memory_limit(device=None) -> tuple[int, str]:
     return 16 * 2 ** 30, "assumed memory"
 
 
+def check_whole_read(path, shape, itemsize: int, what: str = "") -> None:
+    """Refuse to read a ``shape`` raster of ``itemsize``-byte samples whole when it exceeds
+    :func:`memory_limit`, with one line naming the file, both sizes and where the limit comes from."""
+    declared = 1
+    for n in shape:
+        declared *= int(n)
+    declared *= int(itemsize)
+    limit, source = memory_limit()
+    if declared > limit:
+        raise RsadaptError(f"cannot read {what}{path}: it declares a {'x'.join(str(int(n)) for n in shape)} image of "
+                           f"{declared / 2 ** 30:.1f} GiB, more than the {limit / 2 ** 30:.1f} GiB limit ({source}) "
+                           f"for reading it whole (use rsadapt.io.open_raster for windows)")
+
+
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:

@@ -322,3 +322,20 @@ def test_upconv_phase_kernels_equal_upsample_then_conv():
     with torch.inference_mode():
         flipped = up(x)
     assert (flipped - fast).abs().max() > 0.1 and torch.allclose(flipped, reference(), atol=1e-5)
+
+
+def test_fused_volume_at_inference_is_the_groupwise_and_concat_volumes(monkeypatch):
+    """The inference fused volume (rows gathered over split runs, channels-last, no 5-D product) is
+    [group-wise volume, concat volume] of the definition-tested functions above, over signed
+    candidates with some outside the image."""
+    monkeypatch.setattr(cost, "_CHUNK_BYTES", 7 * 4 * 8 // max(1, torch.get_num_threads()))
+    g = torch.Generator().manual_seed(7)
+    left = {"gw4": torch.randn(2, 8, 3, 20, generator=g), "concat4": torch.randn(2, 3, 3, 20, generator=g)}
+    right = {"gw4": torch.randn(2, 8, 3, 20, generator=g), "concat4": torch.randn(2, 3, 3, 20, generator=g)}
+    with torch.inference_mode():
+        fused = cost.fused_volume(left, right, 4, -6, 9, groups=2)
+    want = torch.cat((cost.groupwise_volume(left["gw4"], right["gw4"], -6, 9, groups=2),
+                      cost.concat_volume(left["concat4"], right["concat4"], -6, 9)), 1)
+    assert fused.is_contiguous(memory_format=torch.channels_last_3d)
+    assert fused.shape == want.shape and torch.allclose(fused, want, atol=1e-6)
+    assert not want[:, :, 0, :, 14:].any() and want[:, :, 0, :, :14].abs().min() > 0  # d = −6: x − d ≥ 20 for x ≥ 14

@@ -310,3 +310,26 @@ def test_an_output_whose_folder_is_a_file_is_a_one_line_error(tmp_path):
     with pytest.raises(RsadaptError, match=r"cannot write output into .*f: it is a file, not a folder"):
         write_disparity_tiff(tmp_path / "f" / "d.tif", np.zeros((8, 8), np.float32))
     assert (tmp_path / "f").read_text() == "a file"
+
+
+def test_whole_reads_over_the_memory_limit_are_refused_with_one_line_for_tiff_and_gdal_formats(tmp_path, monkeypatch):
+    """The TIFF reader and the GDAL reader (here an ERDAS .img) share the whole-read limit: 48×64×3
+    uint16 is 18 KiB, refused under a 16 KiB limit with a line naming the file, the size and where the
+    limit comes from, read under a 32 KiB one; windows of the same file stay readable."""
+    img = np.ascontiguousarray(_image(3, np.uint16)[:48, :64])
+    tif, hfa = tmp_path / "big.tif", tmp_path / "big.img"
+    tifffile.imwrite(tif, img, photometric="rgb")
+    with rasterio.open(hfa, "w", driver="HFA", width=64, height=48, count=3, dtype="uint16") as ds:
+        ds.write(np.moveaxis(img, -1, 0))
+    monkeypatch.setenv("RSADAPT_MEMORY_LIMIT", "16K")
+    for path, kind in ((tif, "TIFF "), (hfa, "")):
+        with pytest.raises(RsadaptError) as err:
+            read_image(path)
+        line = str(err.value)
+        assert "\n" not in line and f"cannot read {kind}{path}" in line and "48x64x3" in line, line
+        assert "$RSADAPT_MEMORY_LIMIT" in line and "reading it whole" in line
+        with open_raster(path) as raster:
+            assert np.array_equal(raster.read_window(0, 8, 0, 8), img[:8, :8])
+    monkeypatch.setenv("RSADAPT_MEMORY_LIMIT", "32K")
+    for path in (tif, hfa):
+        assert np.array_equal(read_image(path), img)

@@ -4,12 +4,9 @@ tiler, a killed run resumed without redoing finished scenes, a corrupt scene rep
 finish (issue 16)."""
 from __future__ import annotations
 
-import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -66,8 +63,8 @@ def work(tmp_path_factory):
     return w
 
 
-def _env():
-    return dict(os.environ, OMP_NUM_THREADS="1")
+def _env(**extra):
+    return dict(os.environ, OMP_NUM_THREADS="1", **extra)
 
 
 def _cli(*argv, ranks: int = 0, timeout: int = 240):
@@ -199,19 +196,13 @@ def test_a_killed_run_resumes_without_redoing_finished_scenes(work, single_batch
     many.write_text("\n".join(lines) + "\n")
     cmd = [sys.executable, "-m", "rsadapt", "predict", "--model", str(work / "model"), "--batch", str(many),
            "--out-dir", str(out), *TILING]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    deadline = time.monotonic() + 180
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if any(r.get("status") == "done" for r in _rows(out)):
-                break
-            time.sleep(0.02)
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    # the run dies inside its second scene (a half-written temp file left behind), as a SIGKILL would
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(RSADAPT_TEST_CRASH_AFTER_SCENES="1"), capture_output=True,
+                          text=True, timeout=180)
+    assert proc.returncode == 137, proc.stderr[-3000:]
+    assert [p for p in out.iterdir() if p.name.startswith(".rsadapt-")]
     done_first = {r["item"] for r in _rows(out) if r.get("status") == "done"}
-    assert 1 <= len(done_first) < 4, "the run must be killed after its first scene and before its last"
+    assert len(done_first) == 1
     stamps = {name: (out / f"{name}_disp.tif").stat().st_mtime_ns for name in done_first}
     proc = _cli("predict", "--model", str(work / "model"), "--batch", str(many), "--out-dir", str(out), *TILING,
                 ranks=2)

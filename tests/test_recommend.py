@@ -204,6 +204,23 @@ def test_zoo_scoring_ranks_models_and_rejects_another_band_count(tmp_path):
     assert "reads 3" in pan.rows[0]["error"] and np.isnan(pan.rows[0]["ce"])
 
 
+def test_zoo_scoring_refuses_an_unknown_encoder_before_scoring_any_model(tmp_path, monkeypatch):
+    """A mistyped --encoder is a one-line error naming it, raised before the (slow) model scoring."""
+    import rsadapt
+    from rsadapt.recommend import core, recommend_models
+
+    model = rsadapt.adapt(rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16)), disp_range=(-16, 16),
+                          normalization="image")
+    rsadapt.save_pretrained(model, tmp_path / "m", training=rsadapt.card.Training(data=[SAME], manner="supervised"))
+    scored = []
+    monkeypatch.setattr(core, "model_scores", lambda *a, **k: scored.append(a) or {})
+    with pytest.raises(RsadaptError) as err:
+        recommend_models(TARGET, [f"local-dir:{tmp_path / 'm'}"], max_pairs=1, crop=64, distance=True,
+                         encoder="no-such-model.tag")
+    assert "no-such-model.tag" in str(err.value) and "\n" not in str(err.value)
+    assert scored == []
+
+
 # -- the verb --------------------------------------------------------------------------------------------
 def _write_folder(root, spec, n):
     from rsadapt.api import load_dataset

@@ -57,7 +57,15 @@ def concat_volume(left: torch.Tensor, right: torch.Tensor, first: int, count: in
 
 
 def fused_volume(left: dict, right: dict, level: int, first: int, count: int, groups: int) -> torch.Tensor:
-    """[group-wise correlation, concat] volume of feature level ``level`` (level k is at 1/2^(k−1))."""
+    """[group-wise correlation, concat] volume of feature level ``level`` (level k is at 1/2^(k−1)).
+    Without autograd it is gathered row by row like the cascade volume (no B×C×D×H×W product
+    temporary, written channels-last)."""
+    if not torch.is_grad_enabled():
+        gl = left[f"gw{level}"]
+        b, _, h, w = gl.shape
+        grid = torch.arange(first, first + count, device=gl.device, dtype=gl.dtype).view(1, count, 1, 1)
+        return _gathered_volume(left, right, level, grid.expand(b, count, h, w), groups, mask_left=True,
+                                append_samples=False)
     gwc = _groupwise_reversed(left[f"gw{level}"], right[f"gw{level}"], first, count, groups)
     cat = _concat_reversed(left[f"concat{level}"], right[f"concat{level}"], first, count)
     return torch.cat((gwc, cat), 1).flip(2)
@@ -85,7 +93,7 @@ def cascade_volume(left: dict, right: dict, level: int, samples: torch.Tensor, g
                    bilinear: bool) -> torch.Tensor:
     """[group-wise correlation, concat(left, warped right), sample values] over per-pixel samples."""
     if not bilinear and not torch.is_grad_enabled():
-        return _cascade_volume_gathered(left, right, level, samples, groups)
+        return _gathered_volume(left, right, level, samples, groups, mask_left=False, append_samples=True)
     gl, gr = left[f"gw{level}"], right[f"gw{level}"]
     b, c, h, w = gl.shape
     n = samples.shape[1]
@@ -119,24 +127,30 @@ def _group_mean_matrix(channels: int, groups: int, like: torch.Tensor) -> torch.
 _CHUNK_BYTES = 1 << 19  # bytes of gathered rows per thread and pass: the gather, product and group mean stay in L2
 
 
-def _cascade_volume_gathered(left: dict, right: dict, level: int, samples: torch.Tensor, groups: int):
-    """:func:`cascade_volume` of whole-pixel samples without autograd, equal to it within float noise
-    (another summation order in the group mean). Each right pixel x − s is a row gathered from a
-    pixels × channels table (``index_select``, a row copy; out-of-image samples read a zero row)
-    instead of a grid sample, and the volume is written channels-last (B×N×H×W×C in memory), the
-    layout the 3D convs take, so no concatenation or layout copy follows. The group-wise part runs
-    over cache-sized runs of pixels: gather, product with the left features, group mean as a product
-    with a C×G averaging matrix (a reduction over 4–8 innermost elements is slow), written into the
-    volume — 2.5–3× faster than streaming the B×C×N×H×W product through memory."""
+def _gathered_volume(left: dict, right: dict, level: int, samples: torch.Tensor, groups: int, *, mask_left: bool,
+                     append_samples: bool) -> torch.Tensor:
+    """The cost volumes of whole-pixel candidates without autograd, equal to the definitions within float
+    noise (another summation order in the group mean): [group-wise correlation, left concat features
+    (zero where x − s leaves the image when ``mask_left``, as the fused volume), right concat features
+    at x − s, then s itself when ``append_samples`` (the cascade volume)].
+
+    Each right pixel x − s is a row gathered from a pixels × channels table (``index_select``, a row
+    copy; out-of-image samples read a zero row) instead of a grid sample or a shifted 5-D product, and
+    the volume is written channels-last (B×N×H×W×C in memory), the layout the 3D convs take, so no
+    concatenation or layout copy follows. The group-wise part runs over cache-sized runs of pixels:
+    gather, product with the left features, group mean as a product with a C×G averaging matrix (a
+    reduction over 4–8 innermost elements is slow), written into the volume — 2.5–3× faster than
+    streaming the B×C×N×H×W product through memory."""
     gl, gr = left[f"gw{level}"], right[f"gw{level}"]
     cl, cr = left[f"concat{level}"], right[f"concat{level}"]
     b, c, h, w = gl.shape
     n, cc, hw = samples.shape[1], cl.shape[1], h * w
     xs = torch.arange(w, device=samples.device).view(1, 1, 1, w)
     src = xs - samples.to(torch.long)
+    inside = (src >= 0) & (src < w)
     pixel = (torch.arange(b * h, device=samples.device) * w).view(b, 1, h, 1) + src
-    index = torch.where((src >= 0) & (src < w), pixel, b * hw)  # B×N×H×W rows; the zero row outside
-    out = gl.new_empty(b, n, h, w, groups + 2 * cc + 1)
+    index = torch.where(inside, pixel, b * hw)  # B×N×H×W rows; the zero row outside
+    out = gl.new_empty(b, n, h, w, groups + 2 * cc + int(append_samples))
     flat_out = out.view(b, n, hw, -1)
     right_rows, left_rows = _pixel_rows(gr), gl.permute(0, 2, 3, 1).reshape(b, hw, c)
     mean = _group_mean_matrix(c, groups, gl)
@@ -151,9 +165,14 @@ def _cascade_volume_gathered(left: dict, right: dict, level: int, samples: torch
                 part.mul_(left_rows[i, start:stop])
                 torch.mm(part, mean, out=grouped[:stop - start])
                 flat_out[i, k, start:stop, :groups] = grouped[:stop - start]
-    out[..., groups:groups + cc] = cl.permute(0, 2, 3, 1).unsqueeze(1)
+    left_concat = cl.permute(0, 2, 3, 1).unsqueeze(1)
+    if mask_left:
+        torch.mul(left_concat, inside.unsqueeze(-1), out=out[..., groups:groups + cc])
+    else:
+        out[..., groups:groups + cc] = left_concat
     out[..., groups + cc:groups + 2 * cc] = torch.index_select(_pixel_rows(cr), 0, index.view(-1)).view(b, n, h, w, cc)
-    out[..., -1] = samples
+    if append_samples:
+        out[..., -1] = samples
     return out.permute(0, 4, 1, 2, 3)
 
 

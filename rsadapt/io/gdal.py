@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import RsadaptError
-from ..utils import OutputError
+from ..utils import OutputError, check_whole_read
 from ._common import existing_file, output_path
 from .tags import ImageInfo, georef_extratags, georef_of_page
 
@@ -125,22 +125,11 @@ def read_window(ds, y0: int, y1: int, x0: int, x1: int, shape, dtype) -> np.ndar
     return out
 
 
-def check_fits_memory(path, shape, dtype) -> None:
-    from ..utils import memory_limit
-
-    declared = int(np.prod(shape, dtype=object)) * np.dtype(dtype).itemsize
-    limit, source = memory_limit()
-    if declared > limit:
-        raise RsadaptError(f"cannot read {path}: it declares a {'x'.join(map(str, shape))} image of "
-                           f"{declared / 2 ** 30:.1f} GiB, more than the {limit / 2 ** 30:.1f} GiB limit ({source}) "
-                           f"for reading it whole (use rsadapt.io.open_raster for windows)")
-
-
 def read_gdal(path, what: str = "image") -> tuple[np.ndarray, float | None]:
     """``(H×W×C array in its stored dtype, nodata of band 1 or None)`` of any raster GDAL opens."""
     with open_dataset(path, what) as ds:
         shape, dtype = dataset_layout(ds, path)
-        check_fits_memory(path, shape, dtype)
+        check_whole_read(path, shape, np.dtype(dtype).itemsize)
         return read_window(ds, 0, shape[0], 0, shape[1], shape, dtype), _nodata(ds)
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import tifffile
 
 from ..errors import RsadaptError
-from ..utils import atomic_write_bytes
+from ..utils import atomic_write_bytes, check_whole_read
 from ._common import existing_file, output_path
 from .tags import (GDAL_NODATA, GEO_TAGS, ImageInfo, format_nodata, georef_extratags,  # noqa: F401  (public here)
                    georef_of_page)
@@ -71,12 +71,7 @@ def check_tiff_sizes(tif, path, *, whole: bool = True) -> None:
             raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image ({page_bytes} bytes) that its "
                                f"{int(sum(int(c) for c in counts))} bytes of compressed data cannot hold")
     if whole:
-        from ..utils import memory_limit
-
-        limit, source = memory_limit()
-        if declared > limit:
-            raise RsadaptError(f"cannot read TIFF {path}: it declares a {dims} image of {declared / 2 ** 30:.1f} GiB, more than "
-                               f"the {limit / 2 ** 30:.1f} GiB limit ({source}) for reading it whole")
+        check_whole_read(path, shape, dtype.itemsize, "TIFF ")
 
 
 @contextmanager

@@ -104,6 +104,17 @@ def _one_line(exc: BaseException) -> str:
     return text if isinstance(exc, RsadaptError) else f"{type(exc).__name__}: {text}"
 
 
+CRASH_ENV = "RSADAPT_TEST_CRASH_AFTER_SCENES"  # tests: die (no clean-up) after this many scenes of a rank
+
+
+def _crash_inside_next_scene(out_dir: Path) -> None:
+    """Tests: leave what a process killed inside its next scene leaves (a half-written temp file) and
+    exit at once, without Python's clean-up, as a SIGKILL would."""
+    with open(out_dir / f".rsadapt-crash-{os.getpid()}.f32", "wb") as fh:
+        fh.write(b"\0" * 4096)
+    os._exit(137)
+
+
 def _remove_stale_temps(folder: Path) -> None:
     """Temp files a killed run left in the output folder (accumulators, half-written TIFFs)."""
     if not folder.is_dir():
@@ -210,9 +221,12 @@ def run_batch(model, jobs: list[SceneJob], out_dir, settings: RunSettings, ctx, 
     mine = [i for i, r in zip(pending, shared["owners"]) if r == ctx.rank]
     progress = _Progress(ledger, token, [jobs[i].name for i in pending], len(jobs), "scenes",
                          settings.progress) if ctx.is_main else None
+    crash_after = int(os.environ.get(CRASH_ENV, "0") or 0)
     with progress if progress is not None else _nullcontext():
-        for i in mine:
+        for n, i in enumerate(mine, 1):
             _run_scene_job(model, jobs[i], settings, ledger, token, config, tile_progress=False)
+            if n == crash_after and n < len(mine):
+                _crash_inside_next_scene(out_dir)
         if progress is None:
             return {"rank": ctx.rank, "scenes": len(mine)}
         rows = progress.wait()
@@ -304,8 +318,6 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, config: str) -> dict[str, Any]:
     """One scene over the ranks of ``ctx`` in bands of tile rows (module docstring); rank 0 merges them into
     the scene's outputs. Returns the run's summary (rank 0; the other ranks a summary of their share)."""
-    from ..io import open_raster
-
     out_dir = Path(out_dir)
     ledger = Ledger(out_dir, ctx.rank)
     tiler = TiledPredictor(model, tile=settings.tile, overlap=settings.overlap, ramp=settings.ramp,

@@ -104,6 +104,7 @@ def recommend_models(target, tags: Sequence[str] | None = None, *, max_pairs: in
         raise RsadaptError("recommend --zoo: the zoo holds no model (see `rsadapt zoo list`)")
     cards = {t: ModelCard.load(zoo.resolve(t) / "card.json") for t in tags}  # an unknown tag fails here
     spec, dataset = _open_target(target)
+    enc = build_encoder(encoder) if distance else None  # a mistyped --encoder fails before any scoring
     rows, scores = [], {}
     for tag in tags:
         _say(f"scoring {tag} on {spec}", quiet)
@@ -123,7 +124,6 @@ def recommend_models(target, tags: Sequence[str] | None = None, *, max_pairs: in
         row["combined"] = combined.get(row["name"], math.nan)
     enc_name = None
     if distance:
-        enc = build_encoder(encoder)
         enc_name = enc.name if enc else None
         _say(f"profiling the target {spec} (encoder: {enc_name or 'none'})", quiet)
         tprof = profile_dataset(dataset, spec=spec, max_pairs=max_pairs, encoder=enc, search_range=search_range)

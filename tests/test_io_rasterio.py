@@ -333,3 +333,23 @@ def test_whole_reads_over_the_memory_limit_are_refused_with_one_line_for_tiff_an
     monkeypatch.setenv("RSADAPT_MEMORY_LIMIT", "32K")
     for path in (tif, hfa):
         assert np.array_equal(read_image(path), img)
+
+
+def test_a_corrupt_block_read_through_gdal_names_gdals_own_reason(tmp_path):
+    """A window over a corrupted deflate tile: one line naming the file and the codec's reason from
+    the chain under rasterio's wrapper error (not only "IReadBlock failed")."""
+    path = tmp_path / "corrupt.tif"
+    img = np.moveaxis(_image(3, np.uint8)[:64, :64], -1, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with rasterio.open(path, "w", driver="GTiff", width=64, height=64, count=3, dtype="uint8", tiled=True,
+                           blockxsize=16, blockysize=16, compress="deflate") as ds:
+            ds.write(img)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 600] = b"\x55" * 600
+    path.write_bytes(bytes(data))
+    with open_raster(path, engine="rasterio") as raster:
+        with pytest.raises(RsadaptError) as err:
+            raster.read_window(0, 64, 0, 64)
+    line = str(err.value)
+    assert "\n" not in line and str(path) in line and "decod" in line.lower(), line

@@ -48,6 +48,7 @@ class Raster:
     def _open_gdal(self, series=None) -> bool:
         """Open the file with GDAL (``mode == "gdal"``); with a tifffile ``series``, only when GDAL sees the
         same image (else False and tifffile reads it)."""
+        from .gdal import _one_line as gdal_reason
         from .gdal import _quiet, dataset_layout
 
         with _quiet() as rasterio:
@@ -56,7 +57,7 @@ class Raster:
             except Exception as exc:  # noqa: BLE001
                 if series is not None:
                     return False
-                raise RsadaptError(f"cannot read image {self.path}: {_one_line(exc)}") from None
+                raise RsadaptError(f"cannot read image {self.path}: {gdal_reason(exc)}") from None
         try:
             if series is not None:
                 layout = gdal_series_layout(ds, series, self.path)
@@ -134,13 +135,14 @@ class Raster:
         if self._whole is not None:
             return self._whole[y0:y1, x0:x1].copy()
         if self._ds is not None:
+            from .gdal import _one_line as gdal_reason
             from .gdal import read_window
 
             with self._lock:
                 try:
                     return read_window(self._ds, y0, y1, x0, x1, self.shape, self.dtype)
-                except Exception as exc:  # noqa: BLE001 - a corrupt block
-                    raise RsadaptError(f"cannot read {self.path}: {_one_line(exc)}") from None
+                except Exception as exc:  # noqa: BLE001 - a corrupt block: GDAL's own reason, not rasterio's wrapper
+                    raise RsadaptError(f"cannot read {self.path}: {gdal_reason(exc)}") from None
         if self._memmap is not None:
             yi, xi, _ = hwc_order(self._axes)
             index = [slice(None)] * self._memmap.ndim

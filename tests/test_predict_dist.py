@@ -221,3 +221,29 @@ def test_a_killed_run_resumes_without_redoing_finished_scenes(work, single_batch
     summary = [r for r in _rows(out) if r.get("kind") == "run"][-1]
     assert summary["predicted"] == 1 and summary["skipped"] == 3
     assert target.read_bytes() == (single_batch / "S2_L_disp.tif").read_bytes()
+
+
+def test_ledger_survives_a_torn_line_and_its_tail_reads_only_what_was_appended(tmp_path):
+    """A kill mid-write leaves a line without its newline: the next entry still starts a line of its
+    own (it used to be glued to the torn one and lost). The progress tail returns each complete entry
+    once, in time order over the ranks, and holds back a line still being written."""
+    from rsadapt.predict.ledger import LedgerTail
+
+    ledger, other = Ledger(tmp_path, rank=0), Ledger(tmp_path, rank=1)
+    tail = LedgerTail(ledger)
+    assert tail.read() == []
+    ledger.append({"item": "a", "status": "done"})
+    with open(ledger.path, "a") as fh:
+        fh.write('{"item": "torn", "sta')  # killed here
+    assert [r["item"] for r in tail.read()] == ["a"]
+    other.append({"item": "b", "status": "done"})
+    ledger.append({"item": "c", "status": "failed"})
+    assert [r["item"] for r in tail.read()] == ["b", "c"]
+    assert tail.read() == []
+    assert [r["item"] for r in Ledger(tmp_path).entries()] == ["a", "b", "c"]
+    with open(other.path, "a") as fh:  # an entry half-written right now: not returned until complete
+        fh.write('{"item": "d", "time": 1e12')
+    assert tail.read() == []
+    with open(other.path, "a") as fh:
+        fh.write("}\n")
+    assert [r["item"] for r in tail.read()] == ["d"]

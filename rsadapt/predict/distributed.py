@@ -33,7 +33,7 @@ import numpy as np
 from ..errors import RsadaptError
 from ..utils import OutputError, ensure_folder, os_reason, sha256_file
 from .batch import SceneJob
-from .ledger import Ledger, checksums, still_done
+from .ledger import Ledger, LedgerTail, checksums, still_done
 from .scene import check_pair, finish_rows, input_nodata, predict_scene, product_spec, warn_nonfinite, write_products
 from .tiling import TiledPredictor, read_rows
 
@@ -137,6 +137,7 @@ class _Progress:
             ledger, token, set(expected), total, what, show
         self.base = total - len(expected)  # done before this run
         self.seen: dict[str, dict] = {}
+        self._tail = LedgerTail(ledger)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
@@ -149,7 +150,7 @@ class _Progress:
         self._thread.join()
 
     def poll(self) -> None:
-        for row in self.ledger.entries():
+        for row in self._tail.read():
             item = row["item"]
             if row.get("run") != self.token or item not in self.expected or item in self.seen:
                 continue

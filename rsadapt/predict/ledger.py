@@ -86,13 +86,53 @@ class Ledger:
         line = json.dumps(row, sort_keys=True) + "\n"
         try:
             ensure_folder(self.folder, "ledger folder")
-            with open(self.path, "a", encoding="utf-8") as fh:
-                fh.write(line)
+            with open(self.path, "a+b") as fh:
+                if fh.tell() > 0:  # a torn last line (a kill mid-write) must not swallow this entry
+                    fh.seek(-1, os.SEEK_END)
+                    if fh.read(1) != b"\n":
+                        line = "\n" + line
+                fh.write(line.encode("utf-8"))
                 fh.flush()
                 os.fsync(fh.fileno())
         except OSError as exc:
             raise OutputError(f"cannot append to the ledger {self.path}: {os_reason(exc)}") from None
         return row
+
+
+class LedgerTail:
+    """The entries appended to every rank's file since the last :meth:`read` (complete lines only; a
+    line still being written waits for the next read): a progress poll costs what was appended, not
+    the whole ledger."""
+
+    def __init__(self, ledger: Ledger) -> None:
+        self.folder = ledger.folder
+        self.offsets: dict[Path, int] = {}
+
+    def read(self) -> list[dict[str, Any]]:
+        rows: list[dict[str, Any]] = []
+        if not self.folder.is_dir():
+            return rows
+        for path in sorted(self.folder.glob("rank-*.jsonl")):
+            start = self.offsets.get(path, 0)
+            try:
+                with open(path, "rb") as fh:
+                    fh.seek(start)
+                    data = fh.read()
+            except OSError:
+                continue
+            end = data.rfind(b"\n")
+            if end < 0:
+                continue
+            self.offsets[path] = start + end + 1
+            for line in data[:end].splitlines():
+                try:
+                    row = json.loads(line)
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    continue
+                if isinstance(row, dict) and "item" in row:
+                    rows.append(row)
+        rows.sort(key=lambda r: float(r.get("time", 0.0)))
+        return rows
 
 
 def _peak_rss_mb() -> float | None:

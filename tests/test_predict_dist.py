@@ -247,3 +247,31 @@ def test_ledger_survives_a_torn_line_and_its_tail_reads_only_what_was_appended(t
     with open(other.path, "a") as fh:
         fh.write("}\n")
     assert [r["item"] for r in tail.read()] == ["d"]
+
+
+def test_a_failed_merge_is_counted_as_the_merge_not_as_a_band(work, monkeypatch):
+    """Every band predicted, then the merge fails (disk full): the summary says so and still counts every
+    band predicted; the rerun redoes the merge only."""
+    from rsadapt.predict import distributed
+    from rsadapt.predict.batch import SceneJob, scene_outputs
+    from rsadapt.predict.ledger import config_key
+    from rsadapt.train.distributed import DistContext
+
+    model = rsadapt.zoo.load_model(str(work / "model"))
+    out = work / "merge_fails"
+    job = SceneJob("big_L", work / "big_L.tif", work / "big_R.tif", scene_outputs(out, "big_L"))
+    settings = distributed.RunSettings(tile=64, overlap=32, progress=False)
+    config = config_key(model, **settings.ledger_settings())
+    real = distributed._merge
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(distributed, "_merge", full_disk)
+    first = distributed.run_scene_bands(model, job, out, settings, DistContext(), config)
+    assert first["merge_failed"] and first["failed"] == 1 and first["predicted_bands"] == first["bands"] > 1
+    assert "No space left" in first["failures"]["big_L#merge"] and not job.outputs.disp.exists()
+    monkeypatch.setattr(distributed, "_merge", real)
+    second = distributed.run_scene_bands(model, job, out, settings, DistContext(), config)
+    assert second["failed"] == 0 and not second["merge_failed"] and second["skipped_bands"] == first["bands"]
+    assert job.outputs.disp.exists()

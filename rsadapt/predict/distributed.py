@@ -380,8 +380,9 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
                            "run": token, "config": config, "error": failed[merge_item]})
         seconds = time.perf_counter() - start
     summary = {"item": f"run:{token}", "kind": "run", "run": token, "status": "done" if not failed else "failed",
-               "scenes": 1, "bands": len(bands), "predicted_bands": n - len(failed), "skipped_bands": len(bands) - n,
-               "failed": len(failed), "failures": failed, "mpx": mpx, "seconds": seconds,
+               "scenes": 1, "bands": len(bands), "predicted_bands": n - len(failed) + (merge_item in failed),
+               "skipped_bands": len(bands) - n, "failed": len(failed), "merge_failed": merge_item in failed,
+               "failures": failed, "mpx": mpx, "seconds": seconds,
                "mpx_per_s": mpx / seconds if seconds > 0 else 0.0, "processes": ctx.world_size}
     ledger.append(summary)
     summary["results"] = [result] if result else []

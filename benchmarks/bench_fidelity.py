@@ -1,4 +1,4 @@
-"""How far each plugin is from the authors' own output (``../shared/reference``), and its speed.
+"""How far each plugin is from the authors' own output (``../shared/reference``).
 
 With the regenerated weights of ``../shared/reference/README.md`` (tests/reference_weights.py) and the
 golden input, prints per plugin the mean, 99th percentile and maximum |Δ| in px against the golden

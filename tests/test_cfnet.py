@@ -293,6 +293,12 @@ def test_cascade_volume_by_row_gather_matches_its_definition(monkeypatch):
     assert outside > 10
     with torch.enable_grad():  # the training path (grid sampling) gives the same volume
         assert torch.allclose(cost.cascade_volume(left, right, 3, samples, groups, bilinear=False), volume, atol=1e-6)
+    # fractional samples are not whole pixels: inference keeps the grid sample's nearest rounding
+    fractional = samples + 0.4 * torch.sign(torch.randn(samples.shape, generator=g))
+    with torch.inference_mode():
+        near = cost.cascade_volume(left, right, 3, fractional, groups, bilinear=False)
+    with torch.enable_grad():
+        assert torch.allclose(near, cost.cascade_volume(left, right, 3, fractional, groups, bilinear=False))
 
 
 def test_upconv_phase_kernels_equal_upsample_then_conv():
@@ -316,6 +322,8 @@ def test_upconv_phase_kernels_equal_upsample_then_conv():
 
     with torch.inference_mode():
         fast = up(x)
+    if torch.backends.mkldnn.is_available():  # the phase-kernel path ran (it alone caches its kernels)
+        assert up.__dict__["_folded_cache"][1].shape == (4 * 5, 6, 2, 2)
     assert fast.shape == (2, 5, 10, 18) and torch.allclose(fast, reference(), atol=1e-5)
     with torch.no_grad():
         up[1][0].weight.mul_(-1)

@@ -125,3 +125,15 @@ def test_single_output_conv3d_is_conv3d_to_one_channel(padding, layout):
     want = torch.nn.functional.conv3d(x, weight, bias, 1, padding)
     assert got.shape == want.shape and torch.allclose(got, want, atol=1e-5)
     assert float(want.abs().mean()) > 0.5
+
+
+def test_single_output_conv3d_refuses_what_it_does_not_compute():
+    from rsadapt.nn import single_output_conv3d
+
+    x = torch.zeros(1, 4, 3, 5, 5)
+    for weight, padding, words in ((torch.zeros(2, 4, 3, 3, 3), (1, 1, 1), "1×C×kD×kH×kW"),
+                                   (torch.zeros(1, 3, 3, 3, 3), (1, 1, 1), "(1, 3, 3, 3, 3)"),
+                                   (torch.zeros(1, 4, 3, 3, 3), (1, 1), "three ints")):
+        with pytest.raises(ValueError) as err:
+            single_output_conv3d(x, weight, None, padding)
+        assert words in str(err.value) and "\n" not in str(err.value)

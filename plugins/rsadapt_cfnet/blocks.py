@@ -72,8 +72,8 @@ def mish(x: torch.Tensor, inplace: bool = False, add: torch.Tensor | None = None
     and three cheap passes, equal to ``F.mish`` within 2e-6 absolute; eˣ overflowing gives x exactly.
     The passes run over cache-sized chunks (128 K elements per thread) with one small scratch buffer
     instead of a full-size temporary: 2–3× faster than whole-tensor passes (which stream every pass
-    through memory), than ``F.mish`` (whose log1p and tanh dominate) and than ``torch.compile`` of the
-    formula (``benchmarks/bench_mish.py``), the same numbers. Chunks much
+    through memory) and than ``F.mish`` (whose log1p and tanh dominate), faster than ``torch.compile`` of the
+    formula (1.5×, and no compile time; ``benchmarks/bench_mish.py``), the same numbers. Chunks much
     smaller than that lose with several threads: each pass is a parallel region whose join then costs
     more than the cache saves, worst on a busy machine. ``inplace`` (and ``add``) overwrite ``x``."""
     if torch.is_grad_enabled() and (x.requires_grad or (add is not None and add.requires_grad)):
@@ -125,7 +125,7 @@ def _folded_cached(owner: nn.Module, conv_weight: torch.Tensor, bn: nn.modules.b
     if torch.is_grad_enabled():
         return _folded(conv_weight, bn, out_dim)
     parts = (conv_weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in parts) + (bn.eps,)
+    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in parts) + (bn.eps, memory_format, transform)
     cached = owner.__dict__.get("_folded_cache")
     if cached is None or cached[0] != key:
         with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable
@@ -152,8 +152,10 @@ class ConvBN2d(nn.Sequential):
         if bn.training:
             out = bn(conv(x))
             return out if add is None else out + add
-        weight, bias = _folded_cached(self, conv.weight, bn, memory_format=torch.channels_last)
-        if (add is not None and not torch.is_grad_enabled() and _onednn(x) and conv.groups == 1
+        fast = _onednn(x)  # oneDNN takes channels-last weights; other paths keep the input's layout
+        weight, bias = _folded_cached(self, conv.weight, bn,
+                                      memory_format=torch.channels_last if fast else torch.contiguous_format)
+        if (add is not None and not torch.is_grad_enabled() and fast and conv.groups == 1
                 and x.is_contiguous(memory_format=torch.channels_last)):
             return torch.ops.mkldnn._convolution_pointwise.binary(
                 x, add.contiguous(memory_format=torch.channels_last), weight, bias, list(conv.padding),
@@ -285,7 +287,7 @@ class UpConv(nn.Sequential):
         if (bn.training or torch.is_grad_enabled() or not _onednn(x) or conv.groups != 1
                 or tuple(conv.kernel_size) != (3, 3) or tuple(conv.padding) != (1, 1)
                 or tuple(conv.stride) != (1, 1) or tuple(conv.dilation) != (1, 1)
-                or up.scale_factor not in (2, 2.0) or up.mode != "nearest"):
+                or conv.padding_mode != "zeros" or up.scale_factor not in (2, 2.0) or up.mode != "nearest"):
             return act(conv_bn_(up(x)))
         weight, bias = _folded_cached(self, conv.weight, bn, memory_format=torch.channels_last,
                                       transform=_phase_weights)

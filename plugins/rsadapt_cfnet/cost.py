@@ -60,10 +60,10 @@ def fused_volume(left: dict, right: dict, level: int, first: int, count: int, gr
     """[group-wise correlation, concat] volume of feature level ``level`` (level k is at 1/2^(k−1)).
     Without autograd it is gathered row by row like the cascade volume (no B×C×D×H×W product
     temporary, written channels-last)."""
-    if not torch.is_grad_enabled():
-        gl = left[f"gw{level}"]
+    gl = left[f"gw{level}"]
+    if not torch.is_grad_enabled() and gl.device.type == "cpu":
         b, _, h, w = gl.shape
-        grid = torch.arange(first, first + count, device=gl.device, dtype=gl.dtype).view(1, count, 1, 1)
+        grid = torch.arange(first, first + count, device=gl.device).view(1, count, 1, 1)  # whole candidates
         return _gathered_volume(left, right, level, grid.expand(b, count, h, w), groups, mask_left=True,
                                 append_samples=False)
     gwc = _groupwise_reversed(left[f"gw{level}"], right[f"gw{level}"], first, count, groups)
@@ -92,7 +92,8 @@ def warp_right(right: torch.Tensor, samples: torch.Tensor, bilinear: bool) -> to
 def cascade_volume(left: dict, right: dict, level: int, samples: torch.Tensor, groups: int,
                    bilinear: bool) -> torch.Tensor:
     """[group-wise correlation, concat(left, warped right), sample values] over per-pixel samples."""
-    if not bilinear and not torch.is_grad_enabled():
+    if (not bilinear and not torch.is_grad_enabled() and samples.device.type == "cpu"
+            and bool((samples == samples.round()).all())):  # whole-pixel samples (the authors' integer cascade)
         return _gathered_volume(left, right, level, samples, groups, mask_left=False, append_samples=True)
     gl, gr = left[f"gw{level}"], right[f"gw{level}"]
     b, c, h, w = gl.shape
@@ -119,6 +120,8 @@ def _pixel_rows(features: torch.Tensor) -> torch.Tensor:
 
 def _group_mean_matrix(channels: int, groups: int, like: torch.Tensor) -> torch.Tensor:
     """C×G matrix averaging each group's consecutive channels (row c has 1/(C/G) in column c // (C/G))."""
+    if channels % groups:
+        raise ValueError(f"group-wise correlation: {channels} channels do not split into {groups} groups")
     per = channels // groups
     owner = torch.arange(channels, device=like.device) // per
     return (owner[:, None] == torch.arange(groups, device=like.device)[None, :]).to(like.dtype) / per
@@ -149,12 +152,12 @@ def _gathered_volume(left: dict, right: dict, level: int, samples: torch.Tensor,
     src = xs - samples.to(torch.long)
     inside = (src >= 0) & (src < w)
     pixel = (torch.arange(b * h, device=samples.device) * w).view(b, 1, h, 1) + src
-    index = torch.where(inside, pixel, b * hw)  # B×N×H×W rows; the zero row outside
+    index = torch.where(inside, pixel, b * hw).contiguous()  # B×N×H×W rows; the zero row outside
     out = gl.new_empty(b, n, h, w, groups + 2 * cc + int(append_samples))
     flat_out = out.view(b, n, hw, -1)
     right_rows, left_rows = _pixel_rows(gr), gl.permute(0, 2, 3, 1).reshape(b, hw, c)
     mean = _group_mean_matrix(c, groups, gl)
-    run = min(hw, max(1, _CHUNK_BYTES * max(1, torch.get_num_threads()) // (4 * c)))
+    run = min(hw, max(1, _CHUNK_BYTES * max(1, torch.get_num_threads()) // (gl.element_size() * c)))
     buffer, grouped = gl.new_empty(run, c), gl.new_empty(run, groups)
     for i in range(b):
         for k in range(n):

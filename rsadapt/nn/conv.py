@@ -12,7 +12,12 @@ def single_output_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
     kernel's depth taps, and output plane d sums tap k of plane d + k − pad: the same sums in another
     order (float noise apart), 2–3× faster than oneDNN's 3D kernel, which vectorises over output
     channels and so runs one output channel at a fraction of its speed. A channels-last input
-    (B×D×H×W×C in memory) is read without a copy."""
+    (B×D×H×W×C in memory) is read without a copy. ``padding``: three ints (zero padding)."""
+    if x.dim() != 5 or weight.dim() != 5 or weight.shape[0] != 1 or weight.shape[1] != x.shape[1]:
+        raise ValueError(f"single_output_conv3d: needs a B×C×D×H×W input and a 1×C×kD×kH×kW weight, got "
+                         f"{tuple(x.shape)} and {tuple(weight.shape)}")
+    if len(padding) != 3:
+        raise ValueError(f"single_output_conv3d: padding must be three ints, got {padding!r}")
     b, c, d, h, w = x.shape
     kd, pd = weight.shape[2], padding[0]
     planes = x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w)  # a view of a channels-last volume

@@ -33,9 +33,10 @@ import numpy as np
 from ..errors import RsadaptError
 from ..utils import OutputError, ensure_folder, os_reason, sha256_file
 from .batch import SceneJob
+from .geometry import row_bands
 from .ledger import Ledger, LedgerTail, checksums, still_done
 from .scene import check_pair, finish_rows, input_nodata, predict_scene, product_spec, warn_nonfinite, write_products
-from .tiling import TiledPredictor, read_rows
+from .tiling import TiledPredictor, _SceneNorm, _uses_image_normalization, band_sums, read_rows, stats_from_sums
 
 PARTS_DIR = ".parts"
 POLL_SECONDS = 0.5
@@ -349,9 +350,12 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
     items = [_band_item(job.name, i) for i in pending]
     progress = _Progress(ledger, token, items, len(bands), "bands", settings.progress) if ctx.is_main else None
     with progress if progress is not None else _nullcontext():
+        norm, norm_error = _shared_scene_norm(ctx, tiler.model, job)  # every rank: a collective
         if mine:
             try:
-                _predict_bands(tiler, job, bands, mine, parts, settings, ledger, token, config)
+                if norm_error is not None:
+                    raise RsadaptError(norm_error)
+                _predict_bands(tiler, job, bands, mine, parts, settings, ledger, token, config, norm)
             except (Exception, SystemExit) as exc:  # noqa: BLE001 - recorded; the scene is redone on a rerun
                 if isinstance(exc, MemoryError):
                     raise
@@ -389,8 +393,49 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
     return summary
 
 
+STATS_ROWS = 512  # rows per part of the scene statistics
+
+
+def _shared_scene_norm(ctx, model, job: SceneJob):
+    """``(scene statistics, None)`` for a model normalised per image (``(None, None)`` otherwise), each
+    rank summing every world-size-th band of 512 rows of both views instead of every rank reading the
+    whole scene; the parts are added in row order, so the numbers are the single process's exactly.
+    ``(None, reason)`` when a view cannot be read (on every rank: the error is shared, not a hang)."""
+    from ..io import open_raster
+
+    if not _uses_image_normalization(model):
+        return None, None
+    try:
+        with open_raster(job.left) as left, open_raster(job.right) as right:
+            views = []
+            for raster in (left, right):
+                bands = list(row_bands(raster.shape[0], STATS_ROWS))
+                views.append((len(bands), raster.shape[2], band_sums(raster, bands[ctx.rank::ctx.world_size])))
+        payload: tuple = ("ok", views)
+    except Exception as exc:  # noqa: BLE001 - reported as the scene's failure
+        payload = ("error", f"{job.left}: {_one_line(exc)}")
+    gathered = [payload]
+    if ctx.enabled:
+        import torch.distributed as dist
+
+        gathered = [None] * ctx.world_size
+        dist.all_gather_object(gathered, payload)
+    errors = [p[1] for p in gathered if p[0] == "error"]
+    if errors:
+        return None, errors[0]
+    stats = []
+    for v in range(2):
+        n, channels = gathered[0][1][v][:2]
+        ordered = [None] * n
+        for rank, (_, views) in enumerate(gathered):
+            for j, part in zip(range(rank, n, len(gathered)), views[v][2]):
+                ordered[j] = part
+        stats.append(stats_from_sums(ordered, channels))
+    return _SceneNorm(*stats), None
+
+
 def _predict_bands(tiler: TiledPredictor, job: SceneJob, bands, mine: list[int], parts: Path,
-                   settings: RunSettings, ledger: Ledger, token: str, config: str) -> None:
+                   settings: RunSettings, ledger: Ledger, token: str, config: str, norm=None) -> None:
     """Predict the tile rows touching this rank's bands; finish, save and record each band as soon as the
     last tile row touching it is done."""
     from ..io import open_raster
@@ -440,7 +485,8 @@ def _predict_bands(tiler: TiledPredictor, job: SceneJob, bands, mine: list[int],
                     clock[0] = time.perf_counter()
                     sums.pop(i, None)
 
-        norm = tiler.scene_norm(left, right)
+        if norm is None:
+            norm = tiler.scene_norm(left, right)
         tiler.run(left, right, accumulate=accumulate, want_right=o.needs_right, left_nodata=left_nodata,
                   right_nodata=right_nodata, want_confidence=o.needs_lr, rows=needed, on_row_done=on_row_done,
                   norm=norm)

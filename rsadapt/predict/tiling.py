@@ -97,27 +97,37 @@ def count_nonfinite(raster, rows: int = 512) -> int:
     return bad
 
 
-def scene_band_stats(raster, rows: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """Per-band mean and std over the pixels with any non-zero band — exactly what ``image``
-    normalisation (:func:`rsadapt.adapter.image_zscore`) computes on a whole image — streamed in row bands."""
-    h, w, c = raster.shape
-    count = 0.0
-    total = np.zeros(c)
-    total_sq = np.zeros(c)
-    for y0, y1 in row_bands(h, rows):
+def band_sums(raster, bands) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Per row band ((y0, y1) pairs), ``(count, per-band sum, per-band sum of squares)`` of the pixels
+    with any non-zero band (NaN / Inf pixels of float images are nodata): the parts of
+    :func:`scene_band_stats`, which processes can compute over their own rows."""
+    parts = []
+    for y0, y1 in bands:
         win = read_rows(raster, y0, y1)
         m = np.any(win != 0, axis=-1)
         if np.issubdtype(win.dtype, np.floating):
-            m &= np.all(np.isfinite(win), axis=-1)  # NaN / Inf pixels are nodata
+            m &= np.all(np.isfinite(win), axis=-1)
         vals = win[m].astype(np.float64)
-        count += vals.shape[0]
-        total += vals.sum(axis=0)
-        total_sq += np.square(vals).sum(axis=0)
+        parts.append((int(vals.shape[0]), vals.sum(axis=0), np.square(vals).sum(axis=0)))
+    return parts
+
+
+def stats_from_sums(parts, channels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std from :func:`band_sums` parts, added in their order (the scene's row order gives the
+    same numbers however many processes computed them); zeros and ones for an image without data."""
+    count, total, total_sq = 0, np.zeros(channels), np.zeros(channels)
+    for n, s, sq in parts:
+        count, total, total_sq = count + n, total + s, total_sq + sq
     if count == 0:
-        return np.zeros(c), np.ones(c)
+        return np.zeros(channels), np.ones(channels)
     mean = total / count
-    var = np.maximum(total_sq / count - mean ** 2, 0.0)
-    return mean, np.sqrt(var)
+    return mean, np.sqrt(np.maximum(total_sq / count - mean ** 2, 0.0))
+
+
+def scene_band_stats(raster, rows: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Per-band mean and std over the pixels with any non-zero band — exactly what ``image``
+    normalisation (:func:`rsadapt.adapter.image_zscore`) computes on a whole image — streamed in row bands."""
+    return stats_from_sums(band_sums(raster, row_bands(raster.shape[0], rows)), raster.shape[2])
 
 
 # -- memory ---------------------------------------------------------------------------------------------

@@ -155,19 +155,26 @@ def test_one_scene_on_two_processes_is_bit_identical_to_one_process(work):
     assert last["predicted_bands"] == 0 and last["skipped_bands"] == len(bands)
 
 
+def _one_scene_bands(work, name):
+    """(model, job, out folder, settings, config) of an in-process one-scene band run into ``name``."""
+    from rsadapt.predict import distributed
+    from rsadapt.predict.batch import SceneJob, scene_outputs
+    from rsadapt.predict.ledger import config_key
+
+    model = rsadapt.zoo.load_model(str(work / "model"))
+    out = work / name
+    job = SceneJob("big_L", work / "big_L.tif", work / "big_R.tif", scene_outputs(out, "big_L"))
+    settings = distributed.RunSettings(tile=64, overlap=32, progress=False)
+    return model, job, out, settings, config_key(model, **settings.ledger_settings())
+
+
 def test_failed_bands_are_redone_and_only_they(work, monkeypatch):
     """In one process: a band that fails is recorded; the rerun predicts the failed bands only and the
     merged output is still bit-identical to the single-process tiler."""
     from rsadapt.predict import distributed, predict_scene
-    from rsadapt.predict.batch import SceneJob, scene_outputs
-    from rsadapt.predict.ledger import config_key
     from rsadapt.train.distributed import DistContext
 
-    model = rsadapt.zoo.load_model(str(work / "model"))
-    out = work / "resume_bands"
-    job = SceneJob("big_L", work / "big_L.tif", work / "big_R.tif", scene_outputs(out, "big_L"))
-    settings = distributed.RunSettings(tile=64, overlap=32, progress=False)
-    config = config_key(model, **settings.ledger_settings())
+    model, job, out, settings, config = _one_scene_bands(work, "resume_bands")
     real = distributed._finish_band
     calls = []
 
@@ -253,15 +260,9 @@ def test_a_failed_merge_is_counted_as_the_merge_not_as_a_band(work, monkeypatch)
     """Every band predicted, then the merge fails (disk full): the summary says so and still counts every
     band predicted; the rerun redoes the merge only."""
     from rsadapt.predict import distributed
-    from rsadapt.predict.batch import SceneJob, scene_outputs
-    from rsadapt.predict.ledger import config_key
     from rsadapt.train.distributed import DistContext
 
-    model = rsadapt.zoo.load_model(str(work / "model"))
-    out = work / "merge_fails"
-    job = SceneJob("big_L", work / "big_L.tif", work / "big_R.tif", scene_outputs(out, "big_L"))
-    settings = distributed.RunSettings(tile=64, overlap=32, progress=False)
-    config = config_key(model, **settings.ledger_settings())
+    model, job, out, settings, config = _one_scene_bands(work, "merge_fails")
     real = distributed._merge
 
     def full_disk(*args, **kwargs):

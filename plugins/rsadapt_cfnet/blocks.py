@@ -278,7 +278,7 @@ class UpConv(nn.Sequential):
     """``Sequential(Upsample(×2, nearest), conv 3×3 + BN, Mish)`` (the authors' ``upconv``, keys
     ``.1.0``/``.1.1``). At inference on CPU float32 the conv runs on the map *before* the upsampling as
     four 2×2 phase kernels (:func:`_phase_weights`) in one oneDNN conv whose outputs are interleaved
-    into the ×2 map: the same sums over 16 instead of 36 taps per output quad (2–2.5× faster; equal
+    into the ×2 map: the same sums over 16 instead of 36 taps per output quad (about 2× faster; equal
     to the upsample-then-conv within float noise, the phase weights being sums of the taps)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -142,8 +142,8 @@ def _gathered_volume(left: dict, right: dict, level: int, samples: torch.Tensor,
     the volume is written channels-last (B×N×H×W×C in memory), the layout the 3D convs take, so no
     concatenation or layout copy follows. The group-wise part runs over cache-sized runs of pixels:
     gather, product with the left features, group mean as a product with a C×G averaging matrix (a
-    reduction over 4–8 innermost elements is slow), written into the volume — 2.5–3× faster than
-    streaming the B×C×N×H×W product through memory."""
+    reduction over 4–8 innermost elements is slow), written into the volume: 1.5–1.7× faster than
+    the grid-sampled cascade volume (``benchmarks/bench_parts.py``)."""
     gl, gr = left[f"gw{level}"], right[f"gw{level}"]
     cl, cr = left[f"concat{level}"], right[f"concat{level}"]
     b, c, h, w = gl.shape

@@ -1,0 +1,103 @@
+"""The CPU inference rewrites of the CFNet and HMSMNet plugins, each against the path it replaced, on
+the shapes of a 512² forward pass (batch 1, default widths).
+
+Each row: the replaced path, the rewrite, both in ms (fastest of ``--runs``), the speed-up and the
+largest difference between their outputs. The replaced paths are the plugins' own slow paths (taken with
+autograd on, or PyTorch's conv for the heads), fed tensors that do not require grad:
+
+- CFNet cascade volume (1/2 and 1/4 levels) and fused volume (1/8): grid sample / shifted 5-D product,
+  concatenation → row gathers and a group-mean matrix product, written channels-last;
+- CFNet upconv (nearest ×2 + 3×3 conv + BN + Mish) → four 2×2 phase kernels on the coarse map;
+- one-output 3D cost heads (HMSMNet regressions, CFNet classifiers) → per-plane 2D taps;
+- HMSMNet attention fusion → broadcast over 2×2×2 blocks, no upsampled volume.
+
+    python benchmarks/bench_parts.py --threads 2
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def best_ms(fn, runs: int):
+    out, best = None, float("inf")
+    for _ in range(runs):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return best * 1e3, out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--runs", type=int, default=5)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from rsadapt_cfnet import cost
+    from rsadapt_cfnet.blocks import _upconv
+    from rsadapt_hmsmnet.blocks import AttentionFusion, fused_conv
+
+    from rsadapt.nn import single_output_conv3d
+
+    g = torch.Generator().manual_seed(0)
+
+    def rand(*shape, layout=torch.contiguous_format):
+        return torch.randn(*shape, generator=g).contiguous(memory_format=layout)
+
+    def slow(fn):  # the plugins take their replaced paths with autograd on
+        def run():
+            with torch.enable_grad():
+                return fn()
+        return run
+
+    def fast(fn):
+        def run():
+            with torch.inference_mode():
+                return fn()
+        return run
+
+    def both(fn):
+        return slow(fn), fast(fn)
+
+    rows = []
+    for name, level, c, cc, groups, size, n in (("cascade volume 1/2", 2, 80, 6, 20, 256, 12),
+                                                 ("cascade volume 1/4", 3, 160, 12, 40, 128, 16)):
+        left = {f"gw{level}": rand(1, c, size, size), f"concat{level}": rand(1, cc, size, size)}
+        right = {f"gw{level}": rand(1, c, size, size), f"concat{level}": rand(1, cc, size, size)}
+        samples = torch.randint(0, 96 // 2 ** (level - 2), (1, n, size, size), generator=g).float()
+        rows.append((f"CFNet {name}", *both(lambda left=left, right=right, level=level, samples=samples, groups=groups:
+                                            cost.cascade_volume(left, right, level, samples, groups, bilinear=False))))
+    left = {"gw4": rand(1, 160, 64, 64), "concat4": rand(1, 12, 64, 64)}
+    right = {"gw4": rand(1, 160, 64, 64), "concat4": rand(1, 12, 64, 64)}
+    rows.append(("CFNet fused volume 1/8", *both(lambda: cost.fused_volume(left, right, 4, 0, 24, 40))))
+    up = _upconv(128, 64).eval()
+    x = rand(2, 128, 128, 128, layout=torch.channels_last)
+    rows.append(("CFNet upconv3 (2×128×128² → 64)", *both(lambda: up(x))))
+    for ch in (8, 16):
+        head = torch.nn.Conv3d(ch, 1, 3, padding=1)
+        volume = rand(1, ch, 32, 128, 128, layout=torch.channels_last_3d)
+        rows.append((f"one-output head, {ch}×32×128² volume",
+                     fast(lambda head=head, volume=volume: fused_conv(volume, head, head.weight, head.bias, None, 0.0)),
+                     fast(lambda head=head, volume=volume: single_output_conv3d(volume, head.weight, head.bias,
+                                                                                (1, 1, 1)))))
+    for ch in (8, 16):
+        fusion = AttentionFusion(ch)
+        coarse = rand(1, ch, 16, 64, 64, layout=torch.channels_last_3d)
+        fine = rand(1, ch, 32, 128, 128, layout=torch.channels_last_3d)
+        rows.append((f"HMSMNet attention fusion, {ch} ch, 1/4",
+                     *both(lambda fusion=fusion, coarse=coarse, fine=fine: fusion(coarse, fine))))
+    print(f"CPU inference rewrites, {args.threads} thread(s), torch {torch.__version__}, best of {args.runs}")
+    print(f"{'part':42s} {'replaced ms':>11s} {'now ms':>8s} {'speed-up':>9s} {'max |Δ|':>9s}")
+    for name, before, after in rows:
+        t0, ref = best_ms(before, args.runs)
+        t1, out = best_ms(after, args.runs)
+        diff = float((out.detach().float() - ref.detach().float()).abs().max())
+        print(f"{name:42s} {t0:11.1f} {t1:8.1f} {t0 / t1:8.2f}× {diff:9.1e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

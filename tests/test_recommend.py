@@ -221,6 +221,43 @@ def test_zoo_scoring_refuses_an_unknown_encoder_before_scoring_any_model(tmp_pat
     assert scored == []
 
 
+def test_zoo_scoring_reads_the_target_pairs_once_for_every_model(tmp_path, monkeypatch):
+    """Two models, two target pairs: the target's pairs are read twice (once each), not four times."""
+    import rsadapt
+    from rsadapt.recommend import core, recommend_models
+
+    tags = []
+    for i in range(2):
+        torch.manual_seed(i)
+        model = rsadapt.adapt(rsadapt.create_model("hmsmnet_tiny", disp_range=(-16, 16)), disp_range=(-16, 16),
+                              normalization="image")
+        rsadapt.save_pretrained(model, tmp_path / f"m{i}", training=rsadapt.card.Training(data=[SAME],
+                                                                                           manner="supervised"))
+        tags.append(f"local-dir:{tmp_path / f'm{i}'}")
+    opened = core._open_target
+
+    def counting(target):
+        spec, dataset = opened(target)
+
+        class Counted:
+            reads = 0
+
+            def __len__(self):
+                return len(dataset)
+
+            def __getitem__(self, i):
+                Counted.reads += 1
+                return dataset[i]
+
+        counting.dataset = Counted()
+        return spec, counting.dataset
+
+    monkeypatch.setattr(core, "_open_target", counting)
+    rec = recommend_models(TARGET, tags, max_pairs=2, crop=64, distance=False)
+    assert len(rec.rows) == 2 and all(np.isfinite(r["ce"]) for r in rec.rows)
+    assert counting.dataset.reads == 2
+
+
 # -- the verb --------------------------------------------------------------------------------------------
 def _write_folder(root, spec, n):
     from rsadapt.api import load_dataset

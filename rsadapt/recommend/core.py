@@ -10,7 +10,7 @@ from typing import Any, Sequence
 from ..errors import RsadaptError
 from .descriptors import DEFAULT_SEARCH_RANGE
 from .profile import DEFAULT_MAX_PAIRS, GROUPS, domain_distance, profile_dataset
-from .scores import SCORE_KEYS, combine, model_scores
+from .scores import SCORE_KEYS, combine, model_scores, target_pairs
 
 
 @dataclass
@@ -105,6 +105,7 @@ def recommend_models(target, tags: Sequence[str] | None = None, *, max_pairs: in
     cards = {t: ModelCard.load(zoo.resolve(t) / "card.json") for t in tags}  # an unknown tag fails here
     spec, dataset = _open_target(target)
     enc = build_encoder(encoder) if distance else None  # a mistyped --encoder fails before any scoring
+    pairs = target_pairs(dataset, max_pairs=max_pairs, crop=crop)  # read once, scored by every model
     rows, scores = [], {}
     for tag in tags:
         _say(f"scoring {tag} on {spec}", quiet)
@@ -112,7 +113,7 @@ def recommend_models(target, tags: Sequence[str] | None = None, *, max_pairs: in
         row = {"name": tag, "train_set": _training_set(cards[tag]), "manner": cards[tag].training.manner,
                "disp_range": list(model.disp_range)}
         try:
-            s = model_scores(model, dataset, max_pairs=max_pairs, crop=crop)
+            s = model_scores(model, dataset, pairs=pairs)
         except RsadaptError as exc:  # e.g. another band count: this model cannot run on the target
             row["error"] = str(exc)
             s = {k: math.nan for k in SCORE_KEYS}

@@ -70,25 +70,35 @@ def pair_scores(model, left: torch.Tensor, right: torch.Tensor, bit_depth: int, 
     return {"ce": ce, "census": float(census), "bounds": bounds}
 
 
-def model_scores(model, dataset, *, max_pairs: int = 8, crop: int | None = 512, margin: float = 1.0,
-                 progress=None) -> dict[str, float]:
-    """Image-mean scores over the first ``max_pairs`` pairs (centre crops of ``crop`` px; 0 / None: whole)."""
+def target_pairs(dataset, *, max_pairs: int = 8, crop: int | None = 512) -> list[tuple]:
+    """``(left, right, bit depth)`` of the first ``max_pairs`` pairs (centre crops of ``crop`` px; 0 / None:
+    whole), read once and scored by every model (:func:`model_scores` ``pairs=``)."""
     n = min(len(dataset), int(max_pairs))
     if n == 0:
         raise RsadaptError(f"{getattr(dataset, 'spec', 'dataset')}: the dataset holds no pair")
-    model.eval()
-    rows = []
+    out = []
     for i in range(n):
         sample = dataset[i]
         bits = int(sample.get("meta", {}).get("bit_depth", 8) or 8)
-        left, right = center_crop(sample["left"], crop), center_crop(sample["right"], crop)
+        out.append((center_crop(sample["left"], crop), center_crop(sample["right"], crop), bits))
+    return out
+
+
+def model_scores(model, dataset, *, max_pairs: int = 8, crop: int | None = 512, margin: float = 1.0,
+                 progress=None, pairs: list[tuple] | None = None) -> dict[str, float]:
+    """Image-mean scores over the first ``max_pairs`` pairs (centre crops of ``crop`` px; 0 / None: whole),
+    or over ``pairs`` already read by :func:`target_pairs`."""
+    pairs = target_pairs(dataset, max_pairs=max_pairs, crop=crop) if pairs is None else pairs
+    model.eval()
+    rows = []
+    for i, (left, right, bits) in enumerate(pairs):
         if left.shape[0] != model.in_chans:
             raise RsadaptError(f"{getattr(dataset, 'spec', 'dataset')}: {left.shape[0]} band(s), but the model "
                                f"{model.card.name} reads {model.in_chans} (select bands with ?bands=...)")
         rows.append(pair_scores(model, left, right, bits, margin=margin))
         if progress:
-            progress(i + 1, n)
-    return {k: float(np.mean([r[k] for r in rows])) for k in SCORE_KEYS} | {"n_pairs": n}
+            progress(i + 1, len(pairs))
+    return {k: float(np.mean([r[k] for r in rows])) for k in SCORE_KEYS} | {"n_pairs": len(pairs)}
 
 
 def combine(scores: dict[str, dict[str, float]]) -> dict[str, float]:

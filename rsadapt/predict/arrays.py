@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import RsadaptError
 from .confidence import DEFAULT_LR_THRESHOLD, lr_products
 from .geometry import DEFAULT_OVERLAP, DEFAULT_TILE, check_tiling
-from .tiling import TiledPredictor, check_cost_volume, data_mask, network_confidence
+from .tiling import TiledPredictor, check_cost_volume, data_mask, infer_views
 
 DEFAULT_MAX_WHOLE_PIXELS = 1024 * 1024
 
@@ -116,22 +116,7 @@ def predict_views(net, left: np.ndarray, right: np.ndarray, *, device, steps=(),
     check_cost_volume(net, h, w, device, what="image")
     lt = torch.from_numpy(left.transpose(2, 0, 1).copy())[None].to(device)
     rt = torch.from_numpy(right.transpose(2, 0, 1).copy())[None].to(device)
-    views: dict[str, np.ndarray] = {}
-    if steps:
-        from ..tta import predict_with_tta
-
-        views["left"] = predict_with_tta(net, lt, rt, steps, bit_depth=bit_depth)[0, 0].float().cpu().numpy()
-    with torch.inference_mode():
-        if not steps or want_lr:
-            out = net(lt, rt)
-            views.setdefault("left", out.disparity[0, 0].float().cpu().numpy())
-            if want_lr:
-                conf = network_confidence(out, h, w)
-                if conf is not None:
-                    views["confidence"] = conf
-        if want_lr:
-            views["right"] = net.predict_right(lt, rt).disparity[0, 0].float().cpu().numpy()
-    return views
+    return infer_views(net, lt, rt, steps=steps, bit_depth=bit_depth, want_right=want_lr, want_confidence=want_lr)
 
 
 def predict(model, left, right, *, tta=None, tile: int | None = None, overlap: int | None = None,

@@ -210,6 +210,29 @@ def network_confidence(out, height: int, width: int) -> np.ndarray | None:
     return None
 
 
+def infer_views(net, left: torch.Tensor, right: torch.Tensor, *, steps=(), bit_depth: int | None = 8,
+                want_right: bool = False, want_confidence: bool = False) -> dict[str, np.ndarray]:
+    """``{"left"[, "confidence"][, "right"]}`` H×W float32 maps of one 1×C×H×W pair (a whole image or a
+    tile): the left view through the test-time ``steps`` when given, else plain; the network's own
+    confidence (of the plain pass) and the right view when asked."""
+    views: dict[str, np.ndarray] = {}
+    if steps:
+        from ..tta import predict_with_tta
+
+        views["left"] = predict_with_tta(net, left, right, steps, bit_depth=bit_depth)[0, 0].float().cpu().numpy()
+    with torch.inference_mode():
+        if not steps or want_confidence:
+            out = net(left, right)
+            views.setdefault("left", out.disparity[0, 0].float().cpu().numpy())
+            if want_confidence:
+                conf = network_confidence(out, *views["left"].shape)
+                if conf is not None:
+                    views["confidence"] = conf
+        if want_right:
+            views["right"] = net.predict_right(left, right).disparity[0, 0].float().cpu().numpy()
+    return views
+
+
 # -- the tiler ------------------------------------------------------------------------------------------
 class TiledPredictor:
     """Run a stereo model over scenes of any size, tile by tile (see the module docstring).
@@ -261,22 +284,9 @@ class TiledPredictor:
                want_confidence: bool = False) -> dict[str, np.ndarray]:
         lt = torch.from_numpy(np.ascontiguousarray(left.transpose(2, 0, 1)))[None].to(self.device, torch.float32)
         rt = torch.from_numpy(np.ascontiguousarray(right.transpose(2, 0, 1)))[None].to(self.device, torch.float32)
-        views = {}
-        if self.tta:
-            from ..tta import predict_with_tta
-
-            views["left"] = predict_with_tta(self.model, lt, rt, self.tta, bit_depth=None)[0, 0].float().cpu().numpy()
-        with torch.inference_mode():
-            if not self.tta or want_confidence:
-                out = self.model(lt, rt)
-                views.setdefault("left", out.disparity[0, 0].float().cpu().numpy())
-                if want_confidence:
-                    conf = network_confidence(out, *views["left"].shape)
-                    if conf is not None:
-                        views["confidence"] = conf
-            if want_right:
-                views["right"] = self.model.predict_right(lt, rt).disparity[0, 0].float().cpu().numpy()
-        return views
+        # tiles of image-normalised models arrive z-scored by the scene: the census scales each by its range
+        return infer_views(self.model, lt, rt, steps=self.tta, bit_depth=None, want_right=want_right,
+                           want_confidence=want_confidence)
 
     def run(self, left, right, *, accumulate: Accumulate, want_right: bool = False, left_nodata: float | None = None,
             right_nodata: float | None = None, want_confidence: bool = False, rows: Iterable[int] | None = None,

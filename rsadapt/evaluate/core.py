@@ -99,26 +99,12 @@ class Evaluator:
             if bad_right.any():
                 right = right.masked_fill(bad_right[None], 0)
             self.nonfinite_pixels += int(bad_left.sum()) + int(bad_right.sum())
-        if h * w <= self.max_whole_pixels:
-            from ..predict import check_cost_volume
+        from ..predict.arrays import predict_views
 
-            check_cost_volume(self.model, h, w, self.device, what="image")
-            pair = left[None].to(self.device, torch.float32), right[None].to(self.device, torch.float32)
-            if self.tta:
-                from ..tta import predict_with_tta
-
-                disp = predict_with_tta(self.model, *pair, self.tta, bit_depth=bit_depth)[0, 0].float().cpu().numpy()
-            else:
-                with torch.inference_mode():
-                    out = self.model(*pair)
-                disp = out.disparity[0, 0].float().cpu().numpy()
-        else:
-            from ..predict import TiledPredictor
-
-            tiler = TiledPredictor(self.model, tile=self.tile, overlap=self.overlap, device=self.device, progress=False,
-                                   tta=self.tta)
-            disp, _ = tiler.predict_arrays(left.numpy().transpose(1, 2, 0), right.numpy().transpose(1, 2, 0),
-                                           nodata=nodata)
+        # whole when small enough, else tiled (the same dispatch as rsadapt.predict on arrays)
+        disp = predict_views(self.model, left.numpy().transpose(1, 2, 0), right.numpy().transpose(1, 2, 0),
+                             device=self.device, steps=self.tta, nodata=nodata, tile=self.tile, overlap=self.overlap,
+                             max_whole_pixels=self.max_whole_pixels, bit_depth=bit_depth)["left"]
         if bad_left is not None and bad_left.any():
             disp = disp.copy()
             disp[bad_left.numpy()] = np.nan

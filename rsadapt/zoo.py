@@ -20,7 +20,7 @@ import torch
 from .card import ModelCard, Training, Weights
 from .checks import check_disp_range
 from .errors import RsadaptError
-from .nn.weights import check_finite, check_state_dict, read_safetensors
+from .nn.weights import check_finite, check_state_dict, input_convs, read_safetensors, refit_input_convs
 from .utils import sha256_file
 
 CARD_FILE = "card.json"
@@ -175,24 +175,29 @@ def load_weights_into(network: torch.nn.Module, path: Path, dtype: str = "float3
     state = read_safetensors(path)
     if dtype != "float32":
         state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    # a model rebuilt for another band count (load_model in_chans=): its declared input convs are refitted
+    refit_input_convs(state, network.state_dict(), input_convs(network), str(path))
     check_state_dict(network, state, str(path))
     check_finite(state, str(path))
     network.load_state_dict(state, strict=True)
 
 
 def load_model(name: str | Path, *, pretrained: bool = True, disp_range=None, in_chans: int | None = None,
-               **arch_overrides: Any):
+               bit_depth: int | None = None, **arch_overrides: Any):
     """Rebuild the adapted model a card describes; with ``pretrained`` verify then load its weights.
 
     ``disp_range`` may replace the card's (the plugins' weights do not depend on the range);
-    ``in_chans`` must match the card when given; ``arch_overrides`` update the card's arch_kwargs.
+    ``in_chans`` other than the card's rebuilds the network for that many bands and refits its declared
+    input convs as the weights load; ``bit_depth`` (the images') other than the card's puts a percentile
+    stretch to the card's bit depth before a fixed-statistics normalisation
+    (:mod:`rsadapt.adapter.bitdepth`); ``arch_overrides`` update the card's arch_kwargs.
     """
+    from .adapter.bitdepth import BitDepthStretch, card_for_target
     from .adapter.model import build_from_card
 
     directory = resolve(name)
     card = verify_dir(directory) if pretrained else ModelCard.load(directory / CARD_FILE)
-    if in_chans is not None and int(in_chans) != card.in_chans:
-        raise RsadaptError(f"{directory / CARD_FILE}: model takes in_chans={card.in_chans}, not {in_chans}")
+    card, stretch = card_for_target(card, in_chans=in_chans, bit_depth=bit_depth, where=str(directory / CARD_FILE))
     if disp_range is not None:
         card = copy.deepcopy(card)
         card.disp_range = list(check_disp_range(disp_range))
@@ -208,6 +213,8 @@ def load_model(name: str | Path, *, pretrained: bool = True, disp_range=None, in
     model = build_from_card(card)
     if pretrained:
         load_weights_into(model.network, directory / card.weights.file, card.weights.dtype)
+    if stretch:
+        model.normalizer = BitDepthStretch(model.normalizer, int(card.bit_depth))
     model.zoo_dir = str(directory)
     return model
 

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rsadapt.nn import single_output_conv3d
+from rsadapt.nn.fastpath import tensor_key
 
 
 def _onednn(x: torch.Tensor) -> bool:
@@ -125,7 +126,7 @@ def _folded_cached(owner: nn.Module, conv_weight: torch.Tensor, bn: nn.modules.b
     if torch.is_grad_enabled():
         return _folded(conv_weight, bn, out_dim)
     parts = (conv_weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in parts) + (bn.eps, memory_format, transform)
+    key = tuple(tensor_key(t) for t in parts) + (bn.eps, memory_format, transform)
     cached = owner.__dict__.get("_folded_cache")
     if cached is None or cached[0] != key:
         with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rsadapt.nn import single_output_conv3d
+from rsadapt.nn.fastpath import tensor_key
 from rsadapt.nn.tf_ops import KERAS_BN_EPS, Conv2dSame, Conv3dSame, pad_same
 
 # The authors' Keras code uses LeakyReLU(0.2) in the 3D part, ReLU in the 2D features, and Keras's
@@ -47,7 +48,7 @@ def _folded(owner: nn.Module, conv: nn.Module, bn: nn.modules.batchnorm._BatchNo
     """Conv weight and bias with the eval-mode BN folded in, cached on ``owner`` until one of the
     tensors is replaced or changed in place (storage address and version counter)."""
     parts = (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in parts) + (bn.eps,)
+    key = tuple(tensor_key(t) for t in parts) + (bn.eps,)
     cached = owner.__dict__.get("_folded_cache")
     if cached is None or cached[0] != key:
         with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable

@@ -38,22 +38,25 @@ def check_device(name):
 
 
 def resolve_model(spec, *, disp_range=None, normalization: str | None = None, in_chans: int | None = None,
-                  device=None):
-    """The adapted model ``spec`` names, in eval mode on ``device``. An ``nn.Module`` passes through."""
+                  device=None, bit_depth: int | None = None):
+    """The adapted model ``spec`` names, in eval mode on ``device``. An ``nn.Module`` passes through.
+    A trained model is rebuilt for ``in_chans`` bands (input convs refitted) and ``bit_depth``-bit images
+    when they differ from its card's (:func:`rsadapt.zoo.load_model`)."""
     import torch
 
     dev = check_device(device)
     if isinstance(spec, torch.nn.Module):
         model = spec
     else:
-        model = _load(str(spec), disp_range=disp_range, normalization=normalization, in_chans=in_chans)
+        model = _load(str(spec), disp_range=disp_range, normalization=normalization, in_chans=in_chans,
+                      bit_depth=bit_depth)
     model.eval()
     if dev is not None:
         model.to(dev)
     return model
 
 
-def _load(spec: str, *, disp_range, normalization, in_chans):
+def _load(spec: str, *, disp_range, normalization, in_chans, bit_depth=None):
     from ..api import check_disp_range, create_model
     from ..plugins import get_host
 
@@ -83,4 +86,5 @@ def _load(spec: str, *, disp_range, normalization, in_chans):
         if exc.name == "rsadapt.zoo":
             raise RsadaptError(f"cannot load {spec!r}: rsadapt.zoo is not available in this installation") from None
         raise
-    return zoo.load_model(f"local-dir:{path_text}" if looks_like_path else spec, pretrained=True)
+    return zoo.load_model(f"local-dir:{path_text}" if looks_like_path else spec, pretrained=True, in_chans=in_chans,
+                          bit_depth=bit_depth)

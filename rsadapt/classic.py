@@ -22,7 +22,9 @@ def to_gray_u8(image: np.ndarray, bit_depth: int | None = 8) -> np.ndarray:
     if arr.ndim == 2:
         arr = arr[..., None]
     if bit_depth is None:
-        lo, hi = np.percentile(arr, (0.5, 99.5)) if arr.size else (0.0, 1.0)
+        has_data = np.any(arr != 0, axis=2)  # nodata pixels (all bands 0) do not enter the percentiles
+        values = arr if has_data.all() else arr[has_data]
+        lo, hi = np.percentile(values, (0.5, 99.5)) if values.size else (0.0, 1.0)
         arr = ((arr - np.float32(lo)) * np.float32(255.0 / max(float(hi - lo), 1e-6))).astype(np.float32)
     else:
         arr = arr * (255.0 / float(2 ** bit_depth - 1))

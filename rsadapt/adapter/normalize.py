@@ -52,11 +52,20 @@ class InputNormalizer(nn.Module):
             return x
         if self.mode == "image":
             return image_zscore(x)
-        return (x - self.mean) / self.std
+        # a pixel with a NaN / Inf band is nodata: the raw fill value 0, as a black-border pixel
+        return (finite_or_zero(x) - self.mean) / self.std
+
+
+def finite_or_zero(x: torch.Tensor) -> torch.Tensor:
+    """B×C×H×W ``x`` with every pixel that has a NaN / Inf band set to 0 in all bands (the same values
+    where every band is finite)."""
+    return x.masked_fill(~torch.isfinite(x).all(dim=1, keepdim=True), 0)
 
 
 def image_zscore(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """Per-image, per-band z-score over pixels with data (black borders ignored, then kept at 0)."""
+    """Per-image, per-band z-score over pixels with data (black borders and pixels with a NaN / Inf band
+    ignored, then kept at 0)."""
+    x = finite_or_zero(x)
     has_data = (x != 0).any(dim=1, keepdim=True).to(x.dtype)
     count = has_data.sum(dim=(2, 3), keepdim=True).clamp_min(1.0)
     mean = (x * has_data).sum(dim=(2, 3), keepdim=True) / count

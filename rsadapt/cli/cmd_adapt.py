@@ -15,7 +15,11 @@ def register(sub) -> None:
     p.add_argument("--dataset", required=True, metavar="SPEC", help="the target pairs (e.g. us3d:DIR, folder:DIR, "
                                                                      "list:FILE); ground truth, if any, is ignored")
     p.add_argument("--model", metavar="TAG", help="zoo model to start from (default: the best shipped one)")
-    p.add_argument("--out", required=True, metavar="DIR", help="new output folder")
+    p.add_argument("--out", required=True, metavar="DIR", help="new output folder (or, with --resume, the folder "
+                                                                "of an unfinished run)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the failed or killed run in --out (same --dataset, --model and settings): its "
+                        "finished sources are reused, its training resumes from the last checkpoint")
     p.add_argument("--steps", type=int, default=d.max_steps, help=f"most training steps (default {d.max_steps})")
     p.add_argument("--eval-every", type=int, default=d.eval_every,
                    help=f"steps between CE evaluations (default {d.eval_every})")
@@ -58,6 +62,6 @@ def run(args) -> int:
     plan = AdaptPlan(max_steps=args.steps, eval_every=args.eval_every, patience=args.patience, lr=args.lr,
                      max_pairs=args.max_pairs, seed=args.seed, crop=args.crop, val_crop=args.val_crop,
                      real=args.real)
-    final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet)
+    final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet, resume=args.resume)
     print(final)
     return 0

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..errors import RsadaptError
-from .files import read_disparity_array, read_raster
+from .files import read_disparity_array, read_image_data, read_raster
 
 Sample = dict
 
@@ -148,7 +148,7 @@ class StereoDataset(torch.utils.data.Dataset):
 
     # -- loading ---------------------------------------------------------------------------------
     def _load_image(self, path: Path) -> np.ndarray:
-        raw = read_raster(path)
+        raw = read_image_data(path)  # a declared image nodata becomes the 0 fill value
         if self.band_selection is not None:
             if max(self.band_selection) >= raw.shape[2]:
                 raise RsadaptError(f"{path}: has {raw.shape[2]} band(s); cannot select bands {self.band_selection}")

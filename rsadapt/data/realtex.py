@@ -45,6 +45,11 @@ FIELDS = ("synth", "gt", "mix")
 
 
 # -- the warp ----------------------------------------------------------------------------------------
+def warp_margin(max_disp: float) -> int:
+    """Columns a warped crop reads on each side of its ``size`` columns for fields up to ±``max_disp``."""
+    return int(math.ceil(float(max_disp))) + 2
+
+
 def fill_nearest(disp: np.ndarray) -> np.ndarray:
     """NaN holes filled with the value of the nearest valid pixel (a plausible surface for warping)."""
     bad = ~np.isfinite(disp)
@@ -154,9 +159,11 @@ def _vegetation(image: np.ndarray) -> np.ndarray:
     return (g > 1.02 * r) & (g > 1.02 * b)
 
 
-def date_change(rng: np.random.Generator, image: np.ndarray, field: np.ndarray, peak: float) -> np.ndarray:
+def date_change(rng: np.random.Generator, image: np.ndarray, field: np.ndarray, peak: float,
+                data: np.ndarray | None = None) -> np.ndarray:
     """The look of another acquisition date: shadows of another sun, vegetation season, per-band gain
-    and gamma, haze (values in DN; ``peak`` is the DN scale)."""
+    and gamma, haze (values in DN; ``peak`` is the DN scale; the haze level is the mean of the ``data``
+    pixels, all when None)."""
     out = image.copy()
     if rng.random() < 0.6:  # shadows cast by the field's relief for another sun
         az, el = rng.uniform(0, 2 * np.pi), np.deg2rad(rng.uniform(30, 70))
@@ -172,7 +179,8 @@ def date_change(rng: np.random.Generator, image: np.ndarray, field: np.ndarray, 
     gamma = 2.0 ** rng.uniform(-0.3, 0.3)
     x = np.clip(out * gain / peak, 0, 1) ** gamma
     haze = rng.uniform(0, 0.15) if rng.random() < 0.5 else 0.0
-    x = x * (1 - haze) + haze * float(x.mean())
+    level = float(x.mean()) if data is None or not data.any() else float(x[data].mean())
+    x = x * (1 - haze) + haze * level
     return (x * peak).astype(np.float32)
 
 
@@ -230,7 +238,7 @@ class RealTextureDataset(GeneratedDataset):
         src = self.sources[int(rng.integers(len(self.sources)))]
         labelled = [s for s in self.sources if s.disp is not None and s.right is not None]
         if self.real > 0 and labelled and rng.random() < self.real:
-            return self._real_crop(rng, labelled[int(rng.integers(len(labelled)))])
+            return self._real_crop(rng, labelled[int(rng.integers(len(labelled)))], seed)
         return self._warped(rng, src, seed)
 
     def _crop_box(self, rng, src_shape, width_extra: int):
@@ -247,7 +255,7 @@ class RealTextureDataset(GeneratedDataset):
                 "dtype": "float32", "nodata": float("nan"), "seed": int(seed), **extra}
 
     def _warped(self, rng, src: _Source, seed: int) -> dict:
-        s, margin = self.size, int(math.ceil(self.max_disp)) + 2
+        s, margin = self.size, warp_margin(self.max_disp)
         view = src.image
         mode = self.field
         use_gt = src.disp is not None and (mode == "gt" or (mode == "mix" and rng.random() < 0.4))
@@ -255,6 +263,10 @@ class RealTextureDataset(GeneratedDataset):
             view = src.right  # the other view is real texture too
         top, left0 = self._crop_box(rng, view.shape[:2], 2 * margin)
         tex = view[top:top + s, left0:left0 + s + 2 * margin].astype(np.float32)
+        # nodata texture (all bands 0, NaN / Inf) stays nodata in both views, without a label
+        hole = ~(np.any(tex != 0, axis=-1) & np.all(np.isfinite(tex), axis=-1))
+        if hole.any():
+            tex[hole] = 0
         shape = (s, s + 2 * margin)
         if use_gt:
             field = gt_field(rng, src.disp[top:top + s, left0:left0 + s + 2 * margin], self.max_disp)
@@ -268,29 +280,47 @@ class RealTextureDataset(GeneratedDataset):
         disp = field[:, margin:margin + s]
         occ = warped["occlusion"][:, margin:margin + s]
         dy = float(rng.uniform(-self.vshift, self.vshift)) if self.vshift > 0 else 0.0
+        hole_left = hole[:, margin:margin + s] if hole.any() else None
+        hole_right = (_sample_rows(hole.astype(np.float32)[..., None], warped["x_left"])[..., 0] > 0
+                      if hole_left is not None else None)
         if self.radiometry:
-            right = date_change(rng, right, warped["disp_right"], peak)
+            right = date_change(rng, right, warped["disp_right"], peak,
+                                data=None if hole_right is None else ~hole_right)
             left = sensor(rng, left, peak)
             right = sensor(rng, right, peak)
         right = vertical_shift(right, dy)
+        disp_right = warped["disp_right"]
+        if hole_left is not None:
+            hole_right = vertical_shift(hole_right.astype(np.float32)[..., None], dy)[..., 0] > 0
+            left, right = np.where(hole_left[..., None], 0, left), np.where(hole_right[..., None], 0, right)
+            disp = np.where(hole_left, np.nan, disp).astype(np.float32)
+            disp_right = np.where(hole_right, np.nan, disp_right).astype(np.float32)
         sample = {"left": _chw(left), "right": _chw(right)}
         if self.gt:
             sample["disp"] = torch.from_numpy(np.ascontiguousarray(disp))[None]
-            sample["disp_right"] = torch.from_numpy(warped["disp_right"])[None]
-        sample["valid"] = torch.ones((1, s, s), dtype=torch.bool)
+            sample["disp_right"] = torch.from_numpy(disp_right)[None]
+        sample["valid"] = (torch.ones((1, s, s), dtype=torch.bool) if hole_left is None
+                           else torch.from_numpy(~hole_left)[None])
         sample["occlusion"] = torch.from_numpy(np.ascontiguousarray(occ))[None]
         sample["occlusion_right"] = torch.from_numpy(warped["wall"])[None]
         sample["meta"] = self._meta(src, seed, field="gt" if use_gt else "synth", vshift=dy)
         return sample
 
-    def _real_crop(self, rng, src: _Source) -> dict:
+    def _real_crop(self, rng, src: _Source, seed: int) -> dict:
         s = self.size
+        best = None
         for _ in range(8):  # tiles can be half nodata: draw crops until one holds enough LiDAR
             top, left0 = self._crop_box(rng, src.image.shape[:2], 0)
-            box = (slice(top, top + s), slice(left0, left0 + s))
-            disp = src.disp[box]
-            if np.isfinite(disp).mean() >= 0.25:
+            share = float(np.isfinite(src.disp[top:top + s, left0:left0 + s]).mean())
+            if best is None or share > best[0]:
+                best = (share, top, left0)
+            if share >= 0.25:
                 break
+        share, top, left0 = best  # else the crop with the most labels of those drawn
+        if share == 0 and self.gt:  # not one label: a warped crop instead of a sample with nothing to learn
+            return self._warped(rng, src, seed)
+        box = (slice(top, top + s), slice(left0, left0 + s))
+        disp = src.disp[box]
         # an approximate right-view disparity: the left LiDAR disparity warped z-ordered (so flips work);
         # warping the validity mask along says which right pixels come from a LiDAR sample
         warped = forward_warp(np.isfinite(disp).astype(np.float32)[..., None], src.filled[box])
@@ -333,7 +363,7 @@ def _load_sources(location: str, spec: str, *, only, exclude, bands, use_gt: boo
             disp = sample["disp"][0].numpy() if (use_gt and "disp" in sample) else None
             sources.append(_Source(rec.id, left, right, disp, int(sample["meta"]["bit_depth"])))
     else:
-        from .files import read_raster
+        from .files import read_image_data
         from .base import bit_depth_of
 
         files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES
@@ -342,7 +372,7 @@ def _load_sources(location: str, spec: str, *, only, exclude, bands, use_gt: boo
             ident = p.stem
             if (only and ident.upper() not in only) or ident.upper() in exclude:
                 continue
-            raw = read_raster(p)
+            raw = read_image_data(p)  # a declared nodata becomes the 0 fill value
             sources.append(_Source(ident, raw.astype(np.float32), None, None, bit_depth_of(raw.dtype)))
     if not sources:
         raise RsadaptError(f"{spec}: no source image under {root} (after only/exclude)")

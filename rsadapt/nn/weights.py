@@ -121,20 +121,43 @@ def refit_bands_on_load(network: nn.Module) -> nn.Module:
     return network
 
 
+def _holds_tensors(obj: Any) -> bool:
+    return isinstance(obj, dict) and any(isinstance(v, torch.Tensor) for v in obj.values())
+
+
+def _tensor_dicts(obj: Any, path: tuple = (), depth: int = 4) -> list[tuple]:
+    """``(key path, dict)`` of every dict holding tensors inside ``obj`` (dicts only, ``depth`` levels)."""
+    if not isinstance(obj, dict) or depth == 0:
+        return []
+    if _holds_tensors(obj):
+        return [(path, obj)]
+    return [found for k, v in obj.items() for found in _tensor_dicts(v, path + (k,), depth - 1)]
+
+
 def unwrap_state_dict(obj: Any, where: str) -> dict[str, torch.Tensor]:
-    """The tensors of a checkpoint object: ``{"model": sd}``-style wrappers (training scripts) and the
-    DataParallel ``module.`` prefix undone."""
-    if isinstance(obj, dict):
-        for key in WRAPPER_KEYS:
-            if isinstance(obj.get(key), dict):
-                obj = obj[key]
-                break
+    """The tensors of a checkpoint object: ``{"model": sd}``-style wrappers (training scripts), nested
+    ones (``{"model": {"state_dict": sd}}``, ``{"checkpoint": {"net": sd}}``: the wrapper keys first, else
+    the one dict of tensors inside) and the DataParallel ``module.`` prefix undone."""
+    while isinstance(obj, dict) and not _holds_tensors(obj):
+        inner = next((obj[k] for k in WRAPPER_KEYS if isinstance(obj.get(k), dict) and _tensor_dicts(obj[k])), None)
+        if inner is None:
+            break
+        obj = inner
+    if isinstance(obj, dict) and not _holds_tensors(obj):
+        found = _tensor_dicts(obj)
+        if len(found) == 1:
+            obj = found[0][1]
+        elif found:
+            places = ", ".join("/".join(map(repr, p)) for p, _ in found[:4])
+            raise RsadaptError(f"{where}: the checkpoint holds several state_dicts ({places}); save the one to load "
+                               f"alone (torch.save(ckpt[...], 'weights.pth'))")
     if not isinstance(obj, dict) or not obj:
         raise RsadaptError(f"{where}: no state_dict found (expected a dict of tensors, or one under "
                            f"{', '.join(repr(k) for k in WRAPPER_KEYS)})")
     tensors = {str(k): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
     if not tensors:
-        raise RsadaptError(f"{where}: the checkpoint holds no tensors")
+        keys = ", ".join(repr(str(k)) for k in list(obj)[:6]) + (", ..." if len(obj) > 6 else "")
+        raise RsadaptError(f"{where}: the checkpoint holds no tensors (keys: {keys})")
     if all(k.startswith("module.") for k in tensors):
         tensors = {k[len("module."):]: v for k, v in tensors.items()}
     return tensors
@@ -160,12 +183,21 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RsadaptError(f"{path}: refused: the checkpoint needs arbitrary code to unpickle and only "
-                           f"weights_only=True loading is allowed ({first[:160]})") from None
+        raise RsadaptError(f"{path}: refused: the checkpoint needs arbitrary code to unpickle"
+                           f"{_unpickle_culprit(str(exc))}, and only weights_only=True loading is allowed; if "
+                           f"you trust the file, save its state_dict alone (torch.save(state_dict, "
+                           f"'weights.pth')) and convert that") from None
     except Exception as exc:  # noqa: BLE001 - truncated / not a torch file
         raise RsadaptError(f"{path}: cannot read checkpoint: {type(exc).__name__}: {str(exc).splitlines()[0][:160]}") from None
     return unwrap_state_dict(obj, str(path))
+
+
+def _unpickle_culprit(message: str) -> str:
+    """`` (it stores NAME)`` from torch's weights-only refusal — the object it would have to run — or ""."""
+    import re
+
+    found = re.search(r"GLOBAL\s+([A-Za-z_][\w.]*)", message)
+    return f" (it stores {found.group(1)})" if found else ""
 
 
 def check_finite(state: dict[str, torch.Tensor], where: str) -> None:

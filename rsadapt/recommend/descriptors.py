@@ -38,18 +38,39 @@ def gray_fraction(image_hwc: np.ndarray, bit_depth: int) -> np.ndarray:
     return arr.mean(axis=2) / float(2 ** int(bit_depth) - 1)
 
 
-def _zscore(gray: np.ndarray) -> np.ndarray:
-    std = float(gray.std())
-    return (gray - float(gray.mean())) / (std if std > 1e-12 else 1.0)
+def data_pixels(image_hwc: np.ndarray) -> np.ndarray | None:
+    """H×W bool of the pixels that hold data (every band finite, not all bands 0), or None when every pixel
+    does: nodata (NaN, a declared value the dataset reader zeroed, black borders) enters no statistic."""
+    arr = np.asarray(image_hwc)
+    arr = arr[..., None] if arr.ndim == 2 else arr
+    data = np.any(arr != 0, axis=2)
+    if np.issubdtype(arr.dtype, np.floating):
+        data &= np.all(np.isfinite(arr), axis=2)
+    return None if data.all() else data
+
+
+def _zscore(gray: np.ndarray, data: np.ndarray | None = None) -> np.ndarray:
+    """``gray`` z-scored by the mean / std of its ``data`` pixels (all when None); nodata pixels at 0."""
+    if data is None:
+        std = float(gray.std())
+        return (gray - float(gray.mean())) / (std if std > 1e-12 else 1.0)
+    values = gray[data]
+    if values.size == 0:
+        return np.zeros_like(gray)
+    std = float(values.std())
+    return np.where(data, (gray - float(values.mean())) / (std if std > 1e-12 else 1.0), 0).astype(gray.dtype)
 
 
 def radiometry(image_hwc: np.ndarray, bit_depth: int) -> np.ndarray:
     """Band statistics as the networks see them: rsadapt's models normalise each image (z-score), so the
     absolute level and gain of a sensor are removed; what remains is the shape of the gray-level
     distribution (its z-scored quantiles), the contrast (std / mean), the band spread relative to the
-    mean (how coloured the scene is) and the band count."""
+    mean (how coloured the scene is) and the band count — over the pixels that hold data."""
+    data = data_pixels(image_hwc)
     arr = np.nan_to_num(np.asarray(image_hwc, np.float64))
     arr = arr[..., None] if arr.ndim == 2 else arr
+    if data is not None and data.any():
+        arr = arr[data][None]  # 1×N×C: the data pixels only
     gray = arr.mean(axis=2)
     mean, std = float(gray.mean()), float(gray.std())
     z = (np.quantile(gray, QUANTILES) - mean) / std if std > 1e-12 else np.zeros(len(QUANTILES))
@@ -57,22 +78,36 @@ def radiometry(image_hwc: np.ndarray, bit_depth: int) -> np.ndarray:
     return np.array([*z, std / scale, float(arr.std(axis=2).mean()) / scale, float(arr.shape[2])], np.float64)
 
 
-def gradient(gray: np.ndarray) -> np.ndarray:
-    z = _zscore(gray.astype(np.float32))
+def _inner(data: np.ndarray | None) -> np.ndarray | None:
+    """``data`` without its 1-px rim (a 3×3 Sobel there sees the jump to nodata); None when all are data."""
+    if data is None:
+        return None
+    inner = cv2.erode(data.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
+    return inner if inner.any() else data
+
+
+def gradient(gray: np.ndarray, data: np.ndarray | None = None) -> np.ndarray:
+    """Quantiles of the log gradient magnitude and the mean coherence, over the ``data`` pixels (all when
+    None) away from the nodata rim."""
+    z = _zscore(gray.astype(np.float32), data)
     gx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3)
     mag = np.log10(np.hypot(gx, gy) + 1e-3)
     # coherence of the structure tensor averaged over 7×7 windows: 1 for straight edges, 0 for isotropic
     jxx, jyy, jxy = (cv2.GaussianBlur(a, (7, 7), 0) for a in (gx * gx, gy * gy, gx * gy))
     lam = np.sqrt((jxx - jyy) ** 2 + 4 * jxy ** 2)
-    coherence = float((lam / (jxx + jyy + 1e-6)).mean())
+    coherence_map = lam / (jxx + jyy + 1e-6)
+    inner = _inner(data)
+    if inner is not None and inner.any():
+        mag, coherence_map = mag[inner], coherence_map[inner]
+    coherence = float(coherence_map.mean())
     return np.array([*np.quantile(mag, QUANTILES), coherence], np.float64)
 
 
-def power_spectrum(gray: np.ndarray, bins: int = SPECTRUM_BINS) -> np.ndarray:
+def power_spectrum(gray: np.ndarray, bins: int = SPECTRUM_BINS, data: np.ndarray | None = None) -> np.ndarray:
     """log10 mean power of the Hann-windowed z-scored image in ``bins`` log-spaced radial frequency bands
-    from 1/64 to 1/2 cycle per pixel."""
-    z = _zscore(gray.astype(np.float64))
+    from 1/64 to 1/2 cycle per pixel (z-scored over the ``data`` pixels, nodata at the mean)."""
+    z = _zscore(gray.astype(np.float64), data)
     h, w = z.shape
     window = np.outer(np.hanning(h), np.hanning(w))
     power = np.abs(np.fft.fftshift(np.fft.fft2(z * window))) ** 2 / (window ** 2).sum()
@@ -118,7 +153,10 @@ def sgbm_disparity(left_hwc, right_hwc, bit_depth: int, search_range) -> tuple[n
     return disp[:, pad:pad + w], valid[:, pad:pad + w]
 
 
-def disparity_range(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def disparity_range(disp: np.ndarray, valid: np.ndarray, data: np.ndarray | None = None) -> np.ndarray:
+    """Percentiles of the consistent disparities and their share, over the ``data`` pixels (all when None)."""
+    if data is not None and data.any():
+        disp, valid = disp[data], valid[data]
     share = float(valid.mean())
     values = disp[valid & np.isfinite(disp)]
     if values.size < 16:
@@ -133,11 +171,12 @@ def crop_descriptors(left_hwc: np.ndarray, right_hwc: np.ndarray, bit_depth: int
                      search_range=DEFAULT_SEARCH_RANGE) -> dict[str, np.ndarray]:
     """Every image group of one crop (left H×W×C, right H×W×C raw band values)."""
     gray = gray_fraction(left_hwc, bit_depth).astype(np.float32)
+    data = data_pixels(left_hwc)
     disp, valid = sgbm_disparity(left_hwc, right_hwc, bit_depth, search_range)
     return {
         "radiometry": radiometry(left_hwc, bit_depth),
-        "gradient": gradient(gray),
-        "spectrum": power_spectrum(gray),
+        "gradient": gradient(gray, data),
+        "spectrum": power_spectrum(gray, data=data),
         "objects": np.r_[granulometry(disp), granulometry(gray)],
-        "disparity": disparity_range(disp, valid),
+        "disparity": disparity_range(disp, valid, data),
     }

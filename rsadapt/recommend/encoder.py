@@ -37,6 +37,14 @@ class FixedEncoder:
             mean = torch.tensor([0.485, 0.456, 0.406][: self.in_chans]).view(1, -1, 1, 1)
             std = torch.tensor([0.229, 0.224, 0.225][: self.in_chans]).view(1, -1, 1, 1)
             return (x - mean) / std
+        from .descriptors import data_pixels
+
+        data = data_pixels(image_hwc)
+        if data is not None and data.any():  # nodata pixels enter no statistic and stay at 0
+            values = x[..., torch.from_numpy(data)]
+            mean = values.mean(dim=-1)[..., None, None]
+            std = values.std(dim=-1)[..., None, None].nan_to_num(0.0).clamp_min(1e-6)
+            return ((x - mean) / std) * torch.from_numpy(data).to(x.dtype)
         mean = x.mean(dim=(2, 3), keepdim=True)
         std = x.std(dim=(2, 3), keepdim=True).clamp_min(1e-6)
         return (x - mean) / std  # the zoo models' "image" normalisation

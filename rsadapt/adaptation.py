@@ -200,9 +200,10 @@ def write_sources(dataset, model, folder: Path, *, max_pairs: int, quiet: bool,
 
 
 def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = None, plan: AdaptPlan | None = None,
-          quiet: bool = False, resume: bool = False) -> Path:
+          quiet: bool = False, resume: bool = False, teacher: str | None = None) -> Path:
     """Run the adaptation; returns ``OUT/final``. ``resume``: continue the unfinished run in ``out_dir``
-    (started with the same dataset, model and plan)."""
+    (started with the same dataset, model and plan). ``teacher``: a zoo model whose left-right consistent
+    predictions are the pseudo labels (:mod:`rsadapt.teacher`); the CE stop stays on the student."""
     from . import zoo
     from .card import ModelCard
     from .api import load_dataset
@@ -212,6 +213,8 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     out = Path(out_dir)
     tag = model_tag or default_model()
     state = {"dataset": dataset_spec, "model": tag, "plan": asdict(plan)}
+    if teacher:
+        state["teacher"] = teacher
     if resume:
         _check_resume(out, state)
     else:
@@ -220,16 +223,40 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
     target = load_dataset(dataset_spec, gt=False)
     if len(target) == 0:
         raise RsadaptError(f"adapt: {dataset_spec} holds no pair")
-    model = zoo.load_model(tag, pretrained=True).eval()
+    first = target[0]
+    bands, bits = int(first["left"].shape[0]), int(first["meta"].get("bit_depth", 8) or 8)
+    if teacher:  # checked before any write: unknown, too narrow a range, bands it cannot read
+        from .teacher import load_teacher
+
+        labeller = load_teacher(teacher, card, bands=bands, bit_depth=bits)
+        model = labeller.model
+    else:
+        labeller = None
+        model = zoo.load_model(tag, pretrained=True, in_chans=bands, bit_depth=bits).eval()
     dmin, dmax = (float(v) for v in card.disp_range)
     max_disp = max(4.0, min(abs(dmin), abs(dmax)) - 4.0)
     created = not out.exists()
     try:
-        return _run(out, state, target, model, tag, card, plan, max_disp, quiet=quiet, resume=resume)
+        on_final = (lambda final: _record_teacher(final, labeller.card)) if labeller is not None else None
+        return _run(out, state, target, model, tag, card, plan, max_disp, quiet=quiet, resume=resume,
+                    on_final=on_final)
     except BaseException:
         if not resume:
             _undo_fresh(out, created)
         raise
+
+
+def _record_teacher(final: Path, teacher_card) -> None:
+    """The adapted card names its teacher and carries the teacher's terms over to the weights."""
+    from .card import ModelCard
+    from .teacher import student_license, teacher_provenance
+
+    path = final / "card.json"
+    card = ModelCard.load(path)
+    card.provenance = {**(card.provenance or {}), "teacher": teacher_provenance(teacher_card)}
+    card.license = student_license(teacher_card, card.license)
+    card.training.manner = "teacher"  # supervised by the teacher's pseudo labels
+    card.save(path)
 
 
 def _undo_fresh(out: Path, created: bool) -> None:
@@ -272,7 +299,7 @@ def _sources(out: Path, target, model, plan: AdaptPlan, check_size, *, quiet: bo
 
 
 def _run(out: Path, state: dict, target, model, tag: str, card, plan: AdaptPlan, max_disp: float, *, quiet: bool,
-         resume: bool) -> Path:
+         resume: bool, on_final=None) -> Path:
     from .train import run_training
     from .train.checkpoint import list_checkpoints
     from .utils import atomic_write_text
@@ -311,17 +338,20 @@ def _run(out: Path, state: dict, target, model, tag: str, card, plan: AdaptPlan,
         if final.exists():  # an earlier try stopped between moving it and writing the report
             shutil.rmtree(final)
         Path(result.final_dir).rename(final)
+    if on_final is not None and final.is_dir():
+        on_final(final)
     history = [h for h in result.history if h.get("ce") is not None]
     # the trainer evaluates the start model first (eval_at_start): its CE is the "before"
     ce_before = history[0]["ce"] if history and history[0]["step"] == 0 else float("nan")
     ce_after = min(h["ce"] for h in history) if history else float("nan")
     seconds = time.time() - t0
-    report = {"model": tag, "dataset": dataset_spec, "pairs": ids, "vertical_offsets": shifts,
+    report = {"model": tag, "teacher": state.get("teacher"), "dataset": dataset_spec, "pairs": ids, "vertical_offsets": shifts,
               "ce_before": ce_before, "ce_after": ce_after,
               "best_step": result.best_step, "steps": result.steps, "stop_reason": result.stop_reason,
               "seconds": seconds, "threads": torch.get_num_threads(), "plan": asdict(plan),
               "ce_curve": [(h["step"], h["ce"]) for h in history]}
-    lines = [f"# rsadapt adapt: {tag} on {dataset_spec}", "",
+    taught = f" (pseudo labels from the teacher {state['teacher']})" if state.get("teacher") else ""
+    lines = [f"# rsadapt adapt: {tag} on {dataset_spec}{taught}", "",
              f"- pairs: {len(ids)}; steps run: {result.steps}; stop: {result.stop_reason}; "
              f"kept step {result.best_step}", f"- wall time: {seconds / 60:.1f} min on {torch.get_num_threads()} thread(s)",
              f"- CE (left-right consistency on the real target pairs, px): before **{ce_before:.3f}**, "

@@ -11,7 +11,7 @@ from .errors import RsadaptError
 from .jsonfile import parse_json, read_json
 
 DISPARITY_CONVENTION = "left pixel x is at x - d in the right image; right-view d_r: right pixel x at x + d_r in the left"
-MANNERS = ("supervised", "unsupervised", "unsupervised_attention", "pretrain", "converted", "untrained")
+MANNERS = ("supervised", "unsupervised", "unsupervised_attention", "pretrain", "converted", "untrained", "teacher")
 
 
 @dataclass

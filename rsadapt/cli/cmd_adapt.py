@@ -15,6 +15,10 @@ def register(sub) -> None:
     p.add_argument("--dataset", required=True, metavar="SPEC", help="the target pairs (e.g. us3d:DIR, folder:DIR, "
                                                                      "list:FILE); ground truth, if any, is ignored")
     p.add_argument("--model", metavar="TAG", help="zoo model to start from (default: the best shipped one)")
+    p.add_argument("--teacher", metavar="TAG",
+                   help="zoo model whose left-right consistent predictions are the pseudo labels (default: the "
+                        "student's own); its range must cover the student's; the adapted card records it and "
+                        "carries its licence terms over")
     p.add_argument("--out", required=True, metavar="DIR", help="new output folder (or, with --resume, the folder "
                                                                 "of an unfinished run)")
     p.add_argument("--resume", action="store_true",
@@ -62,6 +66,7 @@ def run(args) -> int:
     plan = AdaptPlan(max_steps=args.steps, eval_every=args.eval_every, patience=args.patience, lr=args.lr,
                      max_pairs=args.max_pairs, seed=args.seed, crop=args.crop, val_crop=args.val_crop,
                      real=args.real)
-    final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet, resume=args.resume)
+    final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet, resume=args.resume,
+                  teacher=args.teacher)
     print(final)
     return 0

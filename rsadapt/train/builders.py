@@ -50,8 +50,9 @@ def build_model(cfg: dict[str, Any], train_set, *, quiet: bool = True) -> torch.
     if _is_zoo_reference(arch):
         from ..zoo import load_model
 
+        # the training set's band count: a 3-band model fine-tuned on 1-band pairs has its input convs refitted
         model = load_model(arch, pretrained=cfg["model"]["pretrained"], disp_range=adapter["disp_range"],
-                           **cfg["model"]["kwargs"])
+                           in_chans=_band_count(train_set), **cfg["model"]["kwargs"])
         card = model.card
         if adapter["stats"] or (adapter["normalization"] or card.normalization.mode) != card.normalization.mode:
             # another normalisation than the card's: re-wrap the loaded network (its weights are kept)

@@ -27,8 +27,12 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import math
+import os
+import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +47,12 @@ INPUT_NAMES = ("left", "right")
 OUTPUT_NAMES = ("disparity", "valid")
 # The longest row a dynamic graph's cumulative scans cover (2**16 columns at the scale they run on).
 MAX_SCAN_STEPS = 16
+# Free space kept beyond the file's size when writing an export (the folder's other writers, metadata).
+FREE_SPACE_MARGIN = 1 << 20
+# Float32 copies of the raw example pair alive at once while it is made and run through the graph: the pair,
+# example_inputs' noise / interpolation temporaries, the graph's zeroed and normalised copies (a lower
+# bound: the network's activations come on top).
+PAIR_COPIES = 4
 
 
 class ExportGraph(nn.Module):
@@ -144,6 +154,97 @@ def _tracing_backend():
         yield
 
 
+@contextlib.contextmanager
+def _quiet_exporter():
+    """Warnings and the log lines of torch / onnxscript (torch.onnx's "torchvision is not installed"
+    notes, dynamo's traceback of a pinned size, oneDNN's TF32 note) kept off stderr while exporting: what
+    matters reaches the user as the export's result or as its one-line error."""
+    names = ["torch", "onnxscript", "onnx_ir", "onnx"]
+    names += [n for n, lg in logging.root.manager.loggerDict.items()
+              if isinstance(lg, logging.Logger) and lg.level != logging.NOTSET
+              and n.split(".", 1)[0] in ("torch", "onnxscript", "onnx_ir", "onnx")]
+    loggers = [logging.getLogger(n) for n in dict.fromkeys(names)]
+    levels = [lg.level for lg in loggers]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for lg in loggers:
+            lg.setLevel(logging.CRITICAL + 1)
+        try:
+            yield
+        finally:
+            for lg, level in zip(loggers, levels):
+                lg.setLevel(level)
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2 ** 30:.1f} GiB"
+
+
+def _mib(n: float) -> str:
+    return f"{n / 2 ** 20:.1f} MiB"
+
+
+def memory_bytes(model, height: int, width: int) -> int:
+    """Lower bound of the memory an export at ``height`` × ``width`` needs: :data:`PAIR_COPIES` float32
+    copies of the raw example pair plus the network's finest cost volume (``rsadapt.predict``'s estimate)."""
+    from .predict import cost_volume_bytes
+
+    pair = 2 * int(model.card.in_chans) * int(height) * int(width) * 4
+    return PAIR_COPIES * pair + cost_volume_bytes(model.disp_range, height, width)
+
+
+def check_memory(model, height: int, width: int) -> None:
+    """Refuse, before any allocation, an export size whose example pair cannot fit in memory
+    ($RSADAPT_MEMORY_LIMIT, else the available memory), as ``rsadapt predict`` refuses a tile."""
+    from .utils import memory_limit
+
+    need = memory_bytes(model, height, width)
+    limit, source = memory_limit()
+    if need > limit:
+        raise RsadaptError(f"--size {height} {width}: exporting at {height}x{width} needs at least {_gib(need)} "
+                           f"(the example pair and the cost volume), more than the {_gib(limit)} limit ({source}); "
+                           f"export at a tile size and run big scenes tile by tile")
+
+
+def refuse_pinned_size(model) -> None:
+    """``--dynamic`` for a network known to pin its size (:data:`FIXED_SIZE`): refused before any tracing."""
+    reason = FIXED_SIZE.get(_family(model))
+    if reason:
+        raise RsadaptError(f"{model.arch}: cannot export with dynamic height/width ({reason}); use --static")
+
+
+def write_export(out: str | Path, data: bytes, *, name=None) -> Path:
+    """``data`` into ``out`` through a temp file in its folder (fsynced, then renamed): a full disk or a
+    read-only folder leaves an existing ``out`` as it was and no temp file, and is one
+    :class:`~rsadapt.utils.OutputError` naming ``name`` (default ``out``). A device without room for the
+    file plus :data:`FREE_SPACE_MARGIN` is refused before anything is written."""
+    from .utils import OutputError, make_temp_beside, output_error
+
+    out = Path(out)
+    name = out if name is None else name
+    try:
+        free = shutil.disk_usage(out.parent).free
+    except OSError:
+        free = None
+    if free is not None and free < len(data) + FREE_SPACE_MARGIN:
+        raise OutputError(f"cannot write export {name}: it takes {_mib(len(data))} and only {_mib(free)} is free "
+                          f"on its device")
+    tmp = None
+    try:
+        fd, tmp = make_temp_beside(out)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, out)
+    except OSError as exc:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        raise output_error(name, exc, "export") from None
+    return out
+
+
 # --- export ---------------------------------------------------------------------------------------------
 def example_inputs(model, height: int, width: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """A textured raw pair in the model's band count and value scale (DN of its bit depth, else 8 bit),
@@ -203,34 +304,36 @@ def _family(model) -> str:
 
 
 def export_onnx(model, out: str | Path, *, height: int, width: int, dynamic: bool | None = None,
-                nodata: float | None = None) -> dict:
+                nodata: float | None = None, name=None) -> dict:
     """Write ``out`` (one .onnx file, weights inside) for an adapted ``model``; return what was done.
 
     ``dynamic``: ``None`` asks for dynamic height/width unless the network's family is known to pin the
     size (:data:`FIXED_SIZE`), falling back to the fixed size when the trace pins it; ``True`` fails
-    instead of falling back; ``False`` exports the fixed size."""
-    import warnings
-
+    instead of falling back (at once, before tracing, for a family known to pin it); ``False`` exports
+    the fixed size. The size is refused first when its example pair cannot fit in memory
+    (:func:`check_memory`); the file is written by :func:`write_export` (errors name ``name``)."""
     try:
         import onnx  # noqa: F401
         import onnxscript  # noqa: F401
     except ModuleNotFoundError as exc:
         raise RsadaptError(f"export --format onnx needs the {exc.name!r} package: pip install 'rsadapt[onnx]' "
                            f"(onnx, onnxscript, onnxruntime)") from None
+    if dynamic:
+        refuse_pinned_size(model)
+    check_memory(model, height, width)
     model = model.eval()
     graph = ExportGraph(model, nodata=model.card.nodata if nodata is None else nodata).eval()
     inputs = example_inputs(model, height, width)
-    # One eager run first: a network that caches tensors on first use (PASMNet's closing disk) must cache
-    # real ones, not the fake tensors of tracing (they would become constants of the graph).
-    with torch.inference_mode():
-        graph(*inputs)
-    start = time.perf_counter()
     reason = FIXED_SIZE.get(_family(model)) if dynamic is None else None
     note = f"fixed size: {reason}" if reason else ""
     want_dynamic = dynamic is True or (dynamic is None and not reason)
     program = None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with _quiet_exporter():
+        # One eager run first: a network that caches tensors on first use (PASMNet's closing disk) must cache
+        # real ones, not the fake tensors of tracing (they would become constants of the graph).
+        with torch.inference_mode():
+            graph(*inputs)
+        start = time.perf_counter()
         if want_dynamic:
             try:
                 program = _to_onnx(graph, inputs, dynamic=True)
@@ -246,10 +349,14 @@ def export_onnx(model, out: str | Path, *, height: int, width: int, dynamic: boo
                 program = _to_onnx(graph, inputs, dynamic=False)
             except Exception as exc:  # noqa: BLE001
                 raise RsadaptError(f"{model.arch}: cannot be exported to ONNX: {_first_line(exc)}") from None
-    out = Path(out)
-    program.model.metadata_props.clear()
-    program.model.metadata_props.update(_metadata(model, height, width, is_dynamic))
-    program.save(str(out), external_data=False)  # one write, the metadata inside
+        program.model.metadata_props.clear()
+        program.model.metadata_props.update(_metadata(model, height, width, is_dynamic))
+        try:  # serialised here, written by Python: a full disk is an error, not a half-written file
+            data = program.model_proto.SerializeToString()
+        except ValueError as exc:  # protobuf's 2 GiB limit of one message
+            raise RsadaptError(f"{model.arch}: the ONNX graph is too large for one file ({_first_line(exc)})") \
+                from None
+    write_export(out, data, name=name)
     return {"out": str(out), "format": "onnx", "arch": model.arch, "tag": model.card.tag,
             "dynamic": is_dynamic, "size": [height, width], "opset": OPSET,
             "export_s": round(time.perf_counter() - start, 1), **({"note": note} if note else {})}
@@ -293,24 +400,28 @@ def onnx_max_difference(path: str | Path, model, sizes, nodata: float | None = N
     return result
 
 
-def export_torchscript(model, out: str | Path, *, height: int, width: int, nodata: float | None = None) -> dict:
-    """A traced TorchScript graph of :class:`ExportGraph` at the fixed ``height`` × ``width``."""
-    import warnings
+def export_torchscript(model, out: str | Path, *, height: int, width: int, nodata: float | None = None,
+                       name=None) -> dict:
+    """A traced TorchScript graph of :class:`ExportGraph` at the fixed ``height`` × ``width``.
 
+    The archive is serialised in memory and written by :func:`write_export` (free space checked first,
+    temp file renamed into place): torch's own file writer aborts the process on a full disk."""
+    check_memory(model, height, width)
     model = model.eval()
     graph = ExportGraph(model, nodata=model.card.nodata if nodata is None else nodata).eval()
     inputs = example_inputs(model, height, width)
     start = time.perf_counter()
-    with warnings.catch_warnings(), _tracing_backend(), torch.enable_grad():  # the portable path, as for ONNX
-        warnings.simplefilter("ignore")
+    with _quiet_exporter(), _tracing_backend(), torch.enable_grad():  # the portable path, as for ONNX
         try:
             traced = torch.jit.trace(graph, inputs, check_trace=False)
         except Exception as exc:  # noqa: BLE001 - tracing raises whatever the traced Python raises
             raise RsadaptError(f"{model.arch}: cannot be traced to TorchScript ({_first_line(exc)}); "
                                f"use --format onnx") from None
-    out = Path(out)
     extra = {"rsadapt.card.json": json.dumps(model.card.to_dict(), default=str)}
-    torch.jit.save(traced, str(out), _extra_files=extra)
+    buffer = io.BytesIO()
+    with _quiet_exporter():  # recent torch warns that TorchScript is deprecated: the user asked for it
+        torch.jit.save(traced, buffer, _extra_files=extra)
+    write_export(out, buffer.getvalue(), name=name)
     return {"out": str(out), "format": "torchscript", "arch": model.arch, "tag": model.card.tag, "dynamic": False,
             "size": [height, width], "export_s": round(time.perf_counter() - start, 1)}
 
@@ -318,9 +429,9 @@ def export_torchscript(model, out: str | Path, *, height: int, width: int, nodat
 def torchscript_max_difference(path: str | Path, model, height: int, width: int) -> dict[str, float]:
     """Largest |TorchScript − eager| disparity (px) on the valid pixels at the traced size."""
     graph = ExportGraph(model.eval(), nodata=model.card.nodata).eval()
-    traced = torch.jit.load(str(path))
     left, right = example_inputs(model, height, width, seed=height * 7919 + width)
-    with torch.inference_mode():
+    with _quiet_exporter(), torch.inference_mode():
+        traced = torch.jit.load(str(path))
         disp, valid = graph(left, right)
         got_disp, got_valid = traced(left, right)
     if not torch.equal(got_valid, valid):

@@ -65,7 +65,7 @@ def publish(source: str | Path, zoo_dir: str | Path, *, tag: str, datasets: Sequ
     from .api import load_dataset
     from .card import MANNERS, ModelCard
     from .evaluate import evaluate
-    from .utils import ensure_folder
+    from .utils import OutputError, ensure_folder, os_reason
 
     check_tag(tag)
     if manner is not None and manner not in MANNERS:
@@ -86,11 +86,17 @@ def publish(source: str | Path, zoo_dir: str | Path, *, tag: str, datasets: Sequ
     if target.exists() and not force:
         raise RsadaptError(f"{target}: a model is already published under this tag (give --force to replace it)")
     ensure_folder(Path(zoo_dir), "zoo")
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.publish-", dir=zoo_dir))
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.publish-", dir=zoo_dir))
+    except OSError as exc:
+        raise OutputError(f"zoo publish: cannot write {target}: {os_reason(exc)}") from None
     try:
         return _publish_into(staging / "model", target, model, card, tag=tag, training=training, dtype=dtype,
                              description=description, datasets=datasets, max_samples=max_samples,
                              progress=progress, force=force)
+    except OutputError as exc:  # a full disk while staging: name the target, not the staging folder removed below
+        reason = str(exc).rsplit(": ", 1)[-1]
+        raise OutputError(f"zoo publish: cannot write {target}: {reason} (nothing was replaced)") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 

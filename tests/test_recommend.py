@@ -185,7 +185,7 @@ def test_combine_ranks_by_ce_with_census_and_bounds_as_guards():
     assert combine(scores)["e"] == pytest.approx((0.10 - 0.02) / 0.02)
 
 
-def test_zoo_scoring_ranks_models_and_rejects_another_band_count(tmp_path):
+def test_zoo_scoring_ranks_models_and_serves_another_band_count(tmp_path):
     import rsadapt
     from rsadapt.recommend import recommend_models
 
@@ -201,7 +201,9 @@ def test_zoo_scoring_ranks_models_and_rejects_another_band_count(tmp_path):
     assert row["combined"] == pytest.approx(max(0.0, row["bounds"] - 0.02) / 0.02)
     assert row["train_set"] == SAME and np.isfinite(row["distance"])
     pan = recommend_models("synth:cn-dense+gf7:1:0?size=64", [tag], max_pairs=1, crop=64, distance=False)
-    assert "reads 3" in pan.rows[0]["error"] and np.isnan(pan.rows[0]["ce"])
+    # a 1-band sensor: the 3-band model is scored through its refitted input conv, and the row says so
+    assert "error" not in pan.rows[0] and np.isfinite(pan.rows[0]["ce"])
+    assert pan.rows[0]["note"] == "input convs refitted from 3 to 1 band(s)"
 
 
 def test_zoo_scoring_refuses_an_unknown_encoder_before_scoring_any_model(tmp_path, monkeypatch):

@@ -40,6 +40,8 @@ def run(args) -> int:
         raise RsadaptError(f"--size must be at least 8 8 pixels, got {h} {w}")
     if not (args.tolerance > 0):
         raise RsadaptError(f"--tolerance must be a positive number of pixels, got {args.tolerance}")
+    if args.in_chans is not None and args.in_chans < 1:  # 0 is not "the default"
+        raise RsadaptError(f"--in-chans must be a positive number of bands, got {args.in_chans}")
     if args.format == "torchscript" and args.dynamic:
         raise RsadaptError("--format torchscript is traced at the fixed --size; --dynamic needs --format onnx")
     check_output(args.out, what="--out")
@@ -47,6 +49,9 @@ def run(args) -> int:
                           in_chans=args.in_chans, device="cpu")
     from .. import export
 
+    if args.format == "onnx" and args.dynamic:
+        export.refuse_pinned_size(model)  # before any tracing: it would only find the same
+    export.check_memory(model, h, w)  # before the example pair is allocated
     try:
         fd, tmp = make_temp_beside(args.out)  # the check runs on the new file; an old --out stays until it passes
     except OSError as exc:
@@ -54,13 +59,13 @@ def run(args) -> int:
     os.close(fd)
     try:
         if args.format == "onnx":
-            info = export.export_onnx(model, tmp, height=h, width=w, dynamic=args.dynamic)
+            info = export.export_onnx(model, tmp, height=h, width=w, dynamic=args.dynamic, name=args.out)
             if not args.no_check:
                 sizes = [(h, w)] + ([export.second_size(h, w)] if info["dynamic"] else [])
                 diffs = export.onnx_max_difference(tmp, model, sizes)
                 info["max_abs_diff_px"] = diffs
         else:
-            info = export.export_torchscript(model, tmp, height=h, width=w)
+            info = export.export_torchscript(model, tmp, height=h, width=w, name=args.out)
             if not args.no_check:
                 info["max_abs_diff_px"] = export.torchscript_max_difference(tmp, model, h, w)
         if not args.no_check:  # one refusal for both formats: a file off by more than --tolerance is not written

@@ -2,6 +2,7 @@
 training set for an unlabelled target (no ground truth is read)."""
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -40,6 +41,12 @@ def register(sub) -> None:
 
 
 def _check_out(path: str | None, flag: str, suffixes=None) -> None:
+    """Refuse an output before the ranking runs: a missing folder, a folder as the file, an unknown image
+    type, or a folder where no file can be created (probed with a temp file, removed at once)."""
+    import os
+
+    from ..utils import OutputError, make_temp_beside, os_reason
+
     if path is None:
         return
     out = Path(path)
@@ -50,6 +57,12 @@ def _check_out(path: str | None, flag: str, suffixes=None) -> None:
     if suffixes and out.suffix.lower() not in suffixes:
         raise RsadaptError(f"{flag} {path}: unknown image type {out.suffix or '(none)'!r} "
                            f"(use {', '.join(suffixes)})")
+    try:
+        fd, tmp = make_temp_beside(out)
+    except OSError as exc:
+        raise OutputError(f"{flag} {path}: cannot write into {out.parent}: {os_reason(exc)}") from None
+    os.close(fd)
+    os.unlink(tmp)
 
 
 def parse_weights(text: str | None) -> dict[str, float] | None:
@@ -67,6 +80,8 @@ def parse_weights(text: str | None) -> dict[str, float] | None:
             out[key] = float(value)
         except ValueError:
             raise RsadaptError(f"--weights {text!r}: weight {value!r} of {key} is not a number") from None
+        if not math.isfinite(out[key]):  # float() reads nan / inf: every distance would be NaN / inf
+            raise RsadaptError(f"--weights {text!r}: weight {value.strip()!r} of {key} must be a finite number ≥ 0")
         if out[key] < 0:
             raise RsadaptError(f"--weights {text!r}: weight of {key} must be ≥ 0")
     return out

@@ -55,9 +55,36 @@ def run(args) -> int:
         return 0
     if not args.out:
         raise RsadaptError("train: --out RUN_DIR is required")
+    check_run_dir(args.out)
     from ..train import run_training
 
     result = run_training(resolved, args.out, resume=args.resume, quiet=args.quiet)
     if int(os.environ.get("RANK", "0") or 0) == 0 and not args.quiet:
         print(result.final_dir)
     return 0
+
+
+def check_run_dir(out) -> None:
+    """Refuse, before any data or model is built, a run directory that cannot be written: a file, under a
+    file, or in a folder where no file can be created (probed with a temp file, removed at once; nothing
+    is created on the way)."""
+    import tempfile
+    from pathlib import Path
+
+    from ..utils import OutputError, os_reason
+
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"train --out {out}: it is a file, not a run directory")
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"train --out {out}: {probe} is a file, not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".rsadapt-probe-", suffix=".tmp", dir=probe)
+    except OSError as exc:
+        where = "" if probe == path else f" ({probe})"
+        raise OutputError(f"cannot write train --out {out}{where}: {os_reason(exc)}") from None
+    os.close(fd)
+    os.unlink(tmp)

@@ -60,9 +60,15 @@ def recommend_training_sets(target, candidates: Sequence[str], *, max_pairs: int
     if len(set(candidates)) != len(candidates):
         dup = next(c for c in candidates if list(candidates).count(c) > 1)
         raise RsadaptError(f"recommend: candidate {dup!r} given twice")
-    for g in weights or {}:
+    for g, w in (weights or {}).items():
         if g not in GROUPS:
             raise RsadaptError(f"recommend: unknown distance group {g!r} (known: {', '.join(GROUPS)})")
+        try:
+            value = float(w)
+        except (TypeError, ValueError):
+            value = math.nan
+        if isinstance(w, bool) or not math.isfinite(value) or value < 0:  # NaN would make every distance NaN
+            raise RsadaptError(f"recommend: the weight of {g} must be a finite number ≥ 0, got {w!r}")
     if weights is not None and not any(weights.get(g, 1.0) > 0 for g in GROUPS):
         raise RsadaptError(f"recommend: the weights {weights} give every distance group weight 0")
     spec, dataset = _open_target(target)
@@ -109,12 +115,17 @@ def recommend_models(target, tags: Sequence[str] | None = None, *, max_pairs: in
     rows, scores = [], {}
     for tag in tags:
         _say(f"scoring {tag} on {spec}", quiet)
-        model = zoo.load_model(tag, pretrained=True).eval()
+        # the target's band count and bit depth: a 3-band 8-bit model serves 1-band 16-bit pairs through its
+        # refitted input convs and a stretch to its bit depth (rsadapt.adapter.bitdepth)
+        bands, bits = int(pairs[0][0].shape[0]), int(pairs[0][2])
         row = {"name": tag, "train_set": _training_set(cards[tag]), "manner": cards[tag].training.manner,
-               "disp_range": list(model.disp_range)}
+               "disp_range": list(cards[tag].disp_range)}
+        if bands != cards[tag].in_chans:
+            row["note"] = f"input convs refitted from {cards[tag].in_chans} to {bands} band(s)"
         try:
+            model = zoo.load_model(tag, pretrained=True, in_chans=bands, bit_depth=bits).eval()
             s = model_scores(model, dataset, pairs=pairs)
-        except RsadaptError as exc:  # e.g. another band count: this model cannot run on the target
+        except RsadaptError as exc:  # e.g. a band count the architecture cannot take
             row["error"] = str(exc)
             s = {k: math.nan for k in SCORE_KEYS}
         row.update({k: s[k] for k in SCORE_KEYS})

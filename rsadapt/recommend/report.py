@@ -24,6 +24,8 @@ def table(rec) -> str:
                          f"{_f(r['combined'], '.3f'):>8} {_f(r.get('distance', math.nan), '.3f'):>14}")
             if r.get("error"):
                 lines.append(f"      ! {r['error']}")
+            elif r.get("note"):
+                lines.append(f"      · {r['note']}")
         lines.append("lower is better everywhere; combined: CE relative to these models, raised where the census "
                      "residual or the share at the range bounds flags a failure CE cannot see (0 = most "
                      "consistent, no flag); train-set dist: domain distance of the card's training set")
@@ -40,7 +42,10 @@ def table(rec) -> str:
 
 
 def _atomic_write(path: Path, write) -> None:
-    """Write through a temporary file renamed into place: a failure leaves an existing file intact."""
+    """Write through a temporary file renamed into place: a failure (read-only folder, full disk) leaves an
+    existing file intact, no temporary file, and is one :class:`~rsadapt.utils.OutputError` naming ``path``."""
+    from ..utils import output_error
+
     path = Path(path)
     if not path.parent.exists():
         raise RsadaptError(f"cannot write {path}: folder {path.parent} does not exist")
@@ -48,9 +53,16 @@ def _atomic_write(path: Path, write) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        if isinstance(exc, RsadaptError):
+            raise
+        raise output_error(path, exc) from None
     finally:
         if tmp.exists():
-            tmp.unlink()
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
 
 
 def json_text(rec) -> str:

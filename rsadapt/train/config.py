@@ -109,6 +109,13 @@ _POSITIVE = {"data.batch_size", "data.val_batch_size", "epochs", "steps_per_epoc
 _NON_NEGATIVE = {"data.num_workers", "early_stop.patience", "early_stop.min_delta", "optim.lr",
                  "optim.weight_decay", "optim.min_lr", "optim.gamma", "optim.grad_clip"}
 _REQUIRED = ("model.arch", "data.train")
+# Integer keys with a range of their own; every other integer must fit the int64 torch and numpy count in.
+# The seed seeds torch, numpy and the data order (seed + epoch x stride): kept to 32 bits.
+_INT_RANGES = {"seed": (0, 2 ** 32 - 1)}
+_INT64_MAX = 2 ** 63 - 1
+# Deepest nesting of lists / objects in a config or a --set value (the schema needs 3; free-form
+# dicts such as loss and model.kwargs a few more): deeper is refused before anything recurses into it.
+MAX_DEPTH = 32
 
 
 def defaults() -> dict[str, Any]:
@@ -167,11 +174,35 @@ def _check_leaf(key: str, value: Any, spec: tuple) -> Any:
     if len(spec) > 3 and value not in spec[3]:
         allowed = ", ".join("null" if c is None else str(c) for c in spec[3])
         raise RsadaptError(f"config: {key} must be one of {allowed}, got {json.dumps(value)}")
+    if isinstance(value, int) and not isinstance(value, bool):
+        low, high = _INT_RANGES.get(key, (-_INT64_MAX - 1, _INT64_MAX))
+        if not low <= value <= high:
+            raise RsadaptError(f"config: {key} must be an integer in [{low}, {high}], got {_short(value)}")
     if value is not None and key in _POSITIVE and value <= 0:
         raise RsadaptError(f"config: {key} must be > 0, got {json.dumps(value)}")
     if value is not None and key in _NON_NEGATIVE and value < 0:
         raise RsadaptError(f"config: {key} must be >= 0, got {json.dumps(value)}")
     return value
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = json.dumps(value, allow_nan=True)
+    return text if len(text) <= limit else text[:limit] + "…"
+
+
+def _too_deep(value: Any, limit: int = MAX_DEPTH) -> str | None:
+    """The dotted path (its first components) to the first list / object nested deeper than ``limit``
+    levels in ``value``, else None. Iterative, and it never goes below ``limit`` + 1 levels: a value too
+    deep for Python's recursion is found too."""
+    stack: list[tuple[Any, tuple]] = [(value, ())]
+    while stack:
+        node, path = stack.pop()
+        if len(path) >= limit:
+            shown = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in path[:3]).lstrip(".")
+            return shown + (".…" if len(path) > 3 else "")
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        stack.extend((v, path + (k,)) for k, v in items if isinstance(v, (dict, list)))
+    return None
 
 
 def _merge(user: Any, section: dict, prefix: str, out: dict) -> None:
@@ -195,10 +226,16 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     key = key.strip()
     if not sep or not key:
         raise RsadaptError(f"--set {item!r}: expected key=value (e.g. optim.lr=1e-4)")
+    too_deep = False
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw
+    except RecursionError:  # nested deeper than the parser recurses
+        value, too_deep = None, True
+    if too_deep or isinstance(value, (dict, list)) and _too_deep(value) is not None:
+        shown = raw[:20] + ("…" if len(raw) > 20 else "")
+        raise RsadaptError(f"--set {key}={shown}: the value nests lists / objects more than {MAX_DEPTH} levels deep")
     return key.split("."), value
 
 
@@ -248,6 +285,10 @@ def _check_pair(key: str, value: Any, kind: type, *, increasing: bool, positive:
 
 def resolve_config(user_config: dict, overrides: list[str] | tuple[str, ...] = ()) -> dict:
     """Validate ``user_config`` (plus ``--set`` overrides) and return the complete resolved config."""
+    deep = _too_deep(user_config) if isinstance(user_config, (dict, list)) else None
+    if deep is not None:  # before deepcopy and the checks recurse into it
+        raise RsadaptError(f"config: {deep.lstrip('.') or 'the config'} nests lists / objects more than "
+                           f"{MAX_DEPTH} levels deep")
     user = copy.deepcopy(user_config) if user_config is not None else {}
     if not isinstance(user, dict):
         raise RsadaptError(f"config: expected a JSON object, got {json.dumps(user)}")

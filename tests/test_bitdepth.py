@@ -103,3 +103,35 @@ def test_recommend_ranks_three_band_models_on_one_band_uint16_pairs(tmp_path):
     for tag in (TAG, "hmsmnet_lite.us3d"):
         assert "error" not in rows[tag], rows[tag]
         assert 0 <= rows[tag]["ce"] < 3.0
+
+
+def test_gf7_pair_predicts_end_to_end_with_a_three_band_model_and_with_dsmnet_gf7(tmp_path, monkeypatch):
+    """A real 1-band uint16 GaoFen-7 pair (crop) from the CLI: the shipped 3-band US3D model (input conv
+    refitted) and the authors' GF-7 DSMNet (imported from ../shared) agree on the scene's disparity."""
+    import tifffile
+
+    from conftest import SHARED, require
+    from rsadapt.cli.main import main
+    from rsadapt.io import read_disparity
+
+    gf7 = SHARED / "data" / "whu-gf7-unlabelled"
+    left_src = require(gf7 / "left" / "KM_226_left.tif")
+    h5 = require(SHARED / "weights" / "gf7" / "DSMNetMIX.h5")
+    monkeypatch.setenv(zoo.ZOO_PATH_ENV, str(tmp_path / "userzoo"))
+    assert main(["zoo", "import", "dsmnet.gf7", "--src", str(h5)]) == 0
+    crops = {}
+    for view, src in (("left", left_src), ("right", gf7 / "right" / "KM_226_right.tif")):
+        img = tifffile.imread(src)[384:640, 384:640]
+        assert img.dtype == np.uint16 and img.ndim == 2
+        crops[view] = tmp_path / f"{view}.tif"
+        write_tiff(crops[view], img)
+    maps = {}
+    for tag in ("hmsmnet_lite.us3d", "dsmnet.gf7"):
+        out = tmp_path / f"{tag}.tif"
+        assert main(["predict", "--model", tag, "--left", str(crops["left"]), "--right", str(crops["right"]),
+                     "--out", str(out), "--quiet"]) == 0
+        maps[tag] = read_disparity(out)
+        assert maps[tag].shape == (256, 256) and np.isfinite(maps[tag]).mean() > 0.99
+    a, b = (m[32:-32, 32:-32] for m in maps.values())
+    assert abs(float(np.median(a)) - float(np.median(b))) < 1.5
+    assert float(np.median(np.abs(a - b))) < 1.5

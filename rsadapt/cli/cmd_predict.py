@@ -9,16 +9,21 @@ from __future__ import annotations
 import json
 import os
 import sys
+from pathlib import Path
 
 from .model_args import add_model_arguments, check_tile_arguments
 
 
 def register(sub) -> None:
-    from ..predict import DEFAULT_OVERLAP, DEFAULT_TILE
+    from ..predict import DEFAULT_TILE
 
     p = sub.add_parser("predict", help="predict disparity maps of whole scenes (tiled, bounded memory; "
                        "torchrun shares batches and large scenes between processes)")
     add_model_arguments(p)
+    for action in p._actions:
+        if action.dest == "disp_range":  # predict checks the range against the scene
+            action.help = ("range of a bare architecture; each end at most the scene's width in magnitude "
+                           "(-W <= DMIN, DMAX <= W: a disparity beyond ±W maps every pixel off the other view)")
     p.add_argument("--left", help="left image")
     p.add_argument("--right", help="right image")
     p.add_argument("--out", help="output float32 GeoTIFF (nodata -999)")
@@ -37,15 +42,17 @@ def register(sub) -> None:
                    "holds the ledger that makes a rerun resume")
     p.add_argument("--right-view", action="store_true", help="with --out-dir: also write <stem>_disp_right.tif")
     p.add_argument("--tile", type=int, default=DEFAULT_TILE, help=f"tile size in px (default {DEFAULT_TILE})")
-    p.add_argument("--overlap", type=_overlap, default=DEFAULT_OVERLAP,
-                   help=f"tile overlap in px or 'auto' (default {DEFAULT_OVERLAP}); 3/8 of it must exceed the reach of "
-                        "the tile border (receptive field + max|d|); 'auto' measures that reach on the model")
+    p.add_argument("--overlap", type=_overlap, default="auto",
+                   help="tile overlap in px or 'auto' (default: auto, which measures on the model how far the tile "
+                        "border reaches, receptive field + max|d|, when the scene needs several tiles); 3/8 of it "
+                        "must exceed that reach; 0 only where one tile covers the scene")
     p.add_argument("--blend", choices=("linear", "cosine"), default="linear", help="ramp of the blending weights")
     p.add_argument("--nodata", type=float, default=None, help="input nodata value (default: GDAL_NODATA tag; "
                    "all-zero pixels are always nodata)")
     p.add_argument("--tta", metavar="STEPS", help="test-time steps per tile, comma list of valign (label-free vertical "
                    "re-alignment: each tile's own offset), vflip, lrfill (see rsadapt eval --tta)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, progress lines or summary")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, progress lines or summary (neither "
+                   "the JSON lines on stdout nor the summary on stderr); warnings and errors still print")
     p.set_defaults(func=run)
 
 
@@ -92,7 +99,40 @@ def _check_arguments(args) -> None:
     args.tta = parse_steps(args.tta)  # a bad step fails before any work
     if not (args.lr_threshold >= 0):
         raise RsadaptError(f"--lr-threshold must be a number of pixels >= 0, got {args.lr_threshold}")
-    check_tile_arguments(args.tile, args.overlap)
+    check_tile_arguments(args.tile, args.overlap, allow_zero=True)  # 0: checked against the scene (_scene_checks)
+
+
+def _scene_sizes(args, jobs) -> list[tuple[str, int, int]]:
+    """``(left image, height, width)`` of the scene or of every scene of the batch whose header reads (a
+    broken scene fails, and is reported, when its turn comes)."""
+    from ..io import image_info
+
+    if jobs is None:
+        info = image_info(args.left)
+        return [(str(args.left), int(info.height), int(info.width))]
+    sizes = []
+    for job in jobs:
+        try:
+            info = image_info(job.left)
+        except Exception:  # noqa: BLE001
+            continue
+        sizes.append((str(job.left), int(info.height), int(info.width)))
+    return sizes
+
+
+def _scene_checks(args, model, sizes) -> None:
+    """What needs the scenes' sizes and the model, before any tile: a --disp-range wider than a scene,
+    --overlap 0 where a scene needs more than one tile, and (one scene) two views in different CRSs."""
+    from ..predict.geometry import check_range_width, check_zero_overlap, model_divisor
+    from ..predict.scene import check_georef_pair
+
+    if not args.batch:
+        check_georef_pair(args.left, args.right)
+    if args.disp_range is not None:
+        for name, _, w in sizes:
+            check_range_width(args.disp_range, w, what=f"the scene {name}")
+    if args.overlap == 0:
+        check_zero_overlap(args.tile, sizes, model_divisor(model))
 
 
 def run(args) -> int:
@@ -100,12 +140,15 @@ def run(args) -> int:
     from ..evaluate.model_arg import check_device
     from ..io import image_info
     from ..io._common import existing_file
-    from ..predict import auto_overlap, predict_scene
-    from ..predict.scene import SceneOutputs, check_scene_outputs
+    from ..predict import predict_scene
+    from ..predict.geometry import resolve_overlap
+    from ..predict.lease import FolderLease, output_folders
+    from ..predict.scene import SceneOutputs, check_scene_disk, check_scene_outputs
 
     _check_arguments(args)
     check_device(args.device)
     jobs = None
+    outputs = None
     if args.batch:
         from ..predict.batch import plan_batch
 
@@ -114,23 +157,30 @@ def run(args) -> int:
         existing_file(args.left)
         existing_file(args.right)
         if args.out:
-            check_scene_outputs(args.left, args.right, SceneOutputs(args.out, args.right_out, args.confidence or None,
-                                                                    args.validity or None))
+            outputs = SceneOutputs(*(Path(p) if p else None for p in (args.out, args.right_out, args.confidence,
+                                                                     args.validity)))
+            with FolderLease(output_folders(p for _, p in outputs.items())):  # its probe files are live
+                check_scene_outputs(args.left, args.right, outputs)
     in_chans = args.in_chans
     if in_chans is None and args.left:
         in_chans = image_info(args.left).bands
+    sizes = _scene_sizes(args, jobs)
+    if outputs is not None:  # the free disk against the scene's buffers, before the model is even loaded
+        check_scene_disk(outputs, sizes[0][1], sizes[0][2], args.left, warn=False)  # predict_scene warns
     if args.out:
         model = resolve_model(args.model, disp_range=args.disp_range, normalization=args.normalization,
                               in_chans=in_chans, device=args.device)
-        overlap = auto_overlap(model, args.tile) if args.overlap == "auto" else args.overlap
+        _scene_checks(args, model, sizes)
+        overlap = resolve_overlap(model, args.tile, args.overlap, [s[1:] for s in sizes])
         result = predict_scene(model, args.left, args.right, args.out, right_out=args.right_out,
                                confidence_out=args.confidence or None, validity_out=args.validity or None,
                                tile=args.tile, overlap=overlap, ramp=args.blend, device=args.device,
                                progress=False if args.quiet else None, nodata=args.nodata,
                                lr_threshold=args.lr_threshold, tta=args.tta)
-        print(json.dumps(result))
+        if not args.quiet:
+            print(json.dumps(result))
         return 0
-    return _run_shared(args, jobs, in_chans)
+    return _run_shared(args, jobs, in_chans, sizes)
 
 
 def _products(args) -> dict[str, bool]:
@@ -138,13 +188,11 @@ def _products(args) -> dict[str, bool]:
             "validity": args.validity is not None}
 
 
-def _run_shared(args, jobs, in_chans) -> int:
+def _run_shared(args, jobs, in_chans, sizes) -> int:
     """--batch or one scene with --out-dir: the ledger engine, over the torchrun ranks when there are some."""
-    from pathlib import Path
-
     from ..evaluate import resolve_model
-    from ..predict import auto_overlap
     from ..predict.batch import SceneJob, scene_outputs
+    from ..predict.geometry import resolve_overlap
     from ..predict.distributed import RunSettings, process_group, run_batch, run_scene_bands
     from ..predict.ledger import config_key
     from ..predict.scene import check_scene_outputs
@@ -153,7 +201,8 @@ def _run_shared(args, jobs, in_chans) -> int:
     try:
         model = resolve_model(args.model, disp_range=args.disp_range, normalization=args.normalization,
                               in_chans=in_chans, device=device)
-        overlap = auto_overlap(model, args.tile, warn=ctx.is_main) if args.overlap == "auto" else args.overlap
+        _scene_checks(args, model, sizes)
+        overlap = resolve_overlap(model, args.tile, args.overlap, [s[1:] for s in sizes], warn=ctx.is_main)
         settings = RunSettings(tile=args.tile, overlap=overlap, ramp=args.blend, nodata=args.nodata,
                                lr_threshold=args.lr_threshold, device=device, progress=not args.quiet, tta=args.tta)
         config = config_key(model, **settings.ledger_settings(), **_products(args))
@@ -170,9 +219,9 @@ def _run_shared(args, jobs, in_chans) -> int:
         ctx.close()
     if not ctx.is_main:
         return 0
-    for result in summary.get("results", []):
-        print(json.dumps(result))
     if not args.quiet:
+        for result in summary.get("results", []):
+            print(json.dumps(result))
         _print_summary(summary, args.out_dir)
     return 1 if summary.get("failed") else 0
 

@@ -234,6 +234,15 @@ def geo_of_georef(georef: dict[str, Any] | None) -> dict[str, Any]:
         return geo_of_dataset(ds)
 
 
+def crs_of_georef(georef: dict[str, Any] | None):
+    """The CRS (a rasterio ``CRS``) a GeoTIFF tag dict places the image in — its own, or its GCPs' — or
+    None when it has none (RPCs alone, a plain image). GDAL is loaded only for a dict with geo keys."""
+    if not any(k in (georef or {}) for k in ("GeoKeyDirectory", 34735)):
+        return None
+    geo = geo_of_georef(georef)
+    return geo.get("crs") if geo.get("crs") is not None else geo.get("gcps_crs")
+
+
 def read_dataset_georef(path) -> dict[str, Any]:
     with open_dataset(path, "raster") as ds:
         return georef_of_dataset(ds)

@@ -21,8 +21,9 @@ from .arrays import Prediction
 from .arrays import predict as predict_arrays
 from .batch import batch_pairs, plan_batch, predict_batch
 from .confidence import lr_products
-from .geometry import (DEFAULT_OVERLAP, DEFAULT_TILE, auto_overlap, blend_weights, border_reach, check_tile_arguments,
-                       check_tiling, model_divisor, overlap_for_reach, row_bands, tile_starts)
+from .geometry import (DEFAULT_OVERLAP, DEFAULT_TILE, PREDICT_OVERLAP, auto_overlap, blend_weights, border_reach,
+                       check_range_width, check_tile_arguments, check_tiling, model_divisor, overlap_for_reach,
+                       resolve_overlap, row_bands, tile_starts)
 from .scene import SceneOutputs, predict_scene
 from .tiling import (MEMORY_LIMIT_ENV, OUTPUT_NODATA, ArrayRaster, TiledPredictor, check_cost_volume, count_nonfinite,
                      cost_volume_bytes, data_mask, finite_or_zero, memory_limit, scene_band_stats)
@@ -32,7 +33,7 @@ __all__ = ["TiledPredictor", "ArrayRaster", "tile_starts", "row_bands", "blend_w
            "check_cost_volume", "cost_volume_bytes", "memory_limit", "MEMORY_LIMIT_ENV", "model_divisor",
            "border_reach", "overlap_for_reach", "auto_overlap", "predict_scene", "predict_batch", "batch_pairs",
            "plan_batch", "SceneOutputs", "lr_products", "Prediction", "predict_arrays", "DEFAULT_TILE",
-           "DEFAULT_OVERLAP", "OUTPUT_NODATA"]
+           "DEFAULT_OVERLAP", "PREDICT_OVERLAP", "resolve_overlap", "check_range_width", "OUTPUT_NODATA"]
 
 
 class _CallablePackage(_types.ModuleType):

@@ -35,7 +35,9 @@ from ..utils import OutputError, ensure_folder, os_reason, sha256_file
 from .batch import SceneJob
 from .geometry import row_bands
 from .ledger import Ledger, LedgerTail, checksums, still_done
-from .scene import check_pair, finish_rows, input_nodata, predict_scene, product_spec, warn_nonfinite, write_products
+from .lease import FolderLease
+from .scene import (check_disk_space, check_georef_pair, check_pair, finish_rows, input_nodata, predict_scene,
+                    product_bytes, product_spec, warn_nonfinite, write_products)
 from .tiling import TiledPredictor, _SceneNorm, _uses_image_normalization, band_sums, read_rows, stats_from_sums
 
 PARTS_DIR = ".parts"
@@ -206,13 +208,18 @@ def _deal(weights: list[int], world: int) -> list[int]:
 def run_batch(model, jobs: list[SceneJob], out_dir, settings: RunSettings, ctx, config: str) -> dict[str, Any]:
     """Predict every job not done yet over the ranks of ``ctx``; returns the run's summary (rank 0; the other
     ranks return a summary of their own share)."""
-    out_dir = Path(out_dir)
+    with FolderLease() as lease:  # rank 0 holds DIR while it runs: another run's clean-up leaves its files
+        return _run_batch(model, jobs, Path(out_dir), settings, ctx, config, lease)
+
+
+def _run_batch(model, jobs: list[SceneJob], out_dir: Path, settings: RunSettings, ctx, config: str,
+               lease: FolderLease) -> dict[str, Any]:
     ledger = Ledger(out_dir, ctx.rank)
     start = time.perf_counter()
 
     def plan():
         ensure_folder(out_dir, "--out-dir")
-        _remove_stale_temps(out_dir)
+        lease.add_cleaning(out_dir, lambda: _remove_stale_temps(out_dir))
         latest = ledger.latest()
         pending = [i for i, job in enumerate(jobs) if not still_done(latest.get(job.name), config)]
         owners = _deal([_pixels(jobs[i]) for i in pending], ctx.world_size)
@@ -320,7 +327,12 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, config: str) -> dict[str, Any]:
     """One scene over the ranks of ``ctx`` in bands of tile rows (module docstring); rank 0 merges them into
     the scene's outputs. Returns the run's summary (rank 0; the other ranks a summary of their share)."""
-    out_dir = Path(out_dir)
+    with FolderLease() as lease:  # rank 0 holds DIR while it runs: another run's clean-up leaves its files
+        return _run_scene_bands(model, job, Path(out_dir), settings, ctx, config, lease)
+
+
+def _run_scene_bands(model, job: SceneJob, out_dir: Path, settings: RunSettings, ctx, config: str,
+                     lease: FolderLease) -> dict[str, Any]:
     ledger = Ledger(out_dir, ctx.rank)
     tiler = TiledPredictor(model, tile=settings.tile, overlap=settings.overlap, ramp=settings.ramp,
                            device=settings.device, progress=False, tta=settings.tta)
@@ -331,15 +343,22 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
     def plan():
         from ..io import image_info
 
-        ensure_folder(parts, "band folder")
-        _remove_stale_temps(out_dir)
         info = image_info(job.left)
+        h, w = int(info.height), int(info.width)
+        check_georef_pair(job.left, job.right)
         bands = scene_bands(tiler.tile_rows(int(info.height)))
         latest = ledger.latest()
         if still_done(latest.get(merge_item), config):
             pending: list[int] = []
         else:
             pending = [i for i in range(len(bands)) if not still_done(latest.get(_band_item(job.name, i)), config)]
+            rows = sum(bands[i][1] - bands[i][0] for i in pending)  # the band files still to write, then the merge
+            check_disk_space(out_dir, product_bytes(job.outputs, rows, w),
+                             f"the band files of the {h}x{w} scene {job.left} ({len(job.outputs.items())} "
+                             f"product(s), {rows} rows)", then=product_bytes(job.outputs, h, w),
+                             then_what="its merged outputs")
+        ensure_folder(parts, "band folder")
+        lease.add_cleaning(out_dir, lambda: _remove_stale_temps(out_dir))
         return {"token": uuid.uuid4().hex[:12], "bands": bands, "pending": pending,
                 "merged": not pending and still_done(latest.get(merge_item), config)}
 
@@ -350,7 +369,7 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
     items = [_band_item(job.name, i) for i in pending]
     progress = _Progress(ledger, token, items, len(bands), "bands", settings.progress) if ctx.is_main else None
     with progress if progress is not None else _nullcontext():
-        norm, norm_error = _shared_scene_norm(ctx, tiler.model, job)  # every rank: a collective
+        norm, norm_error = _shared_scene_norm(ctx, tiler.model, job, settings.nodata)  # every rank: a collective
         if mine:
             try:
                 if norm_error is not None:
@@ -396,7 +415,7 @@ def run_scene_bands(model, job: SceneJob, out_dir, settings: RunSettings, ctx, c
 STATS_ROWS = 512  # rows per part of the scene statistics
 
 
-def _shared_scene_norm(ctx, model, job: SceneJob):
+def _shared_scene_norm(ctx, model, job: SceneJob, nodata: float | None = None):
     """``(scene statistics, None)`` for a model normalised per image (``(None, None)`` otherwise), each
     rank summing every world-size-th band of 512 rows of both views instead of every rank reading the
     whole scene; the parts are added in row order, so the numbers are the single process's exactly.
@@ -408,9 +427,10 @@ def _shared_scene_norm(ctx, model, job: SceneJob):
     try:
         with open_raster(job.left) as left, open_raster(job.right) as right:
             views = []
-            for raster in (left, right):
+            for path, raster in ((job.left, left), (job.right, right)):
                 bands = list(row_bands(raster.shape[0], STATS_ROWS))
-                views.append((len(bands), raster.shape[2], band_sums(raster, bands[ctx.rank::ctx.world_size])))
+                views.append((len(bands), raster.shape[2], band_sums(raster, bands[ctx.rank::ctx.world_size],
+                                                                     input_nodata(path, nodata))))
         payload: tuple = ("ok", views)
     except Exception as exc:  # noqa: BLE001 - reported as the scene's failure
         payload = ("error", f"{job.left}: {_one_line(exc)}")
@@ -486,7 +506,7 @@ def _predict_bands(tiler: TiledPredictor, job: SceneJob, bands, mine: list[int],
                     sums.pop(i, None)
 
         if norm is None:
-            norm = tiler.scene_norm(left, right)
+            norm = tiler.scene_norm(left, right, left_nodata, right_nodata)
         tiler.run(left, right, accumulate=accumulate, want_right=o.needs_right, left_nodata=left_nodata,
                   right_nodata=right_nodata, want_confidence=o.needs_lr, rows=needed, on_row_done=on_row_done,
                   norm=norm)

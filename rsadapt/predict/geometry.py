@@ -21,7 +21,10 @@ import torch.nn.functional as F
 from ..errors import RsadaptError
 
 DEFAULT_TILE = 1024
-DEFAULT_OVERLAP = 128
+DEFAULT_OVERLAP = 128  # the fixed overlap of TiledPredictor and of eval's tiling
+# ``rsadapt predict``, predict_scene and rsadapt.predict: measured on the model (see auto_overlap) whenever
+# a scene needs more than one tile; a fixed 128 px was too little for networks with a deep aggregation
+PREDICT_OVERLAP = "auto"
 RAMPS = ("linear", "cosine")
 
 
@@ -99,9 +102,10 @@ def check_tiling(tile, overlap, align: int = 1) -> None:
         raise RsadaptError(f"--overlap {overlap} must be smaller than --tile {tile}")
 
 
-def check_tile_arguments(tile, overlap) -> None:
+def check_tile_arguments(tile, overlap, *, allow_zero: bool = False) -> None:
     """--tile / --overlap as the CLI's help describes them: positive tile, overlap > 0 (3/8 of it must
-    exceed the reach of the tile border, which 0 never does) or ``"auto"``, and smaller than the tile."""
+    exceed the reach of the tile border, which 0 never does) or ``"auto"``, and smaller than the tile.
+    ``allow_zero``: 0 passes here (``predict`` checks it against the scene: :func:`check_zero_overlap`)."""
     if tile is not None and tile <= 0:
         raise RsadaptError(f"--tile must be a positive number of pixels, got {tile}")
     if overlap is None or overlap == "auto":
@@ -109,10 +113,50 @@ def check_tile_arguments(tile, overlap) -> None:
     if overlap < 0:
         raise RsadaptError(f"--overlap must be a positive number of pixels or 'auto', got {overlap}")
     if overlap == 0:
+        if allow_zero:
+            return
         raise RsadaptError("--overlap 0 is not allowed: 3/8 of the overlap must exceed the reach of the tile border "
                            "(use 'auto' to measure it)")
     if tile is not None and overlap >= tile:
         raise RsadaptError(f"--overlap {overlap} must be smaller than --tile {tile}")
+
+
+def aligned_tile(tile: int, align: int = 1) -> int:
+    """The tile size the tiler really uses: ``tile`` rounded up to a multiple of the network's divisor."""
+    align = max(int(align), 1)
+    return int(math.ceil(int(tile) / align) * align)
+
+
+def one_tile(height: int, width: int, tile: int, align: int = 1) -> bool:
+    """True when a ``height``×``width`` scene is a single tile (no seam, the overlap is never used)."""
+    t = aligned_tile(tile, align)
+    return int(height) <= t and int(width) <= t
+
+
+def check_zero_overlap(tile: int, sizes, align: int = 1) -> None:
+    """``--overlap 0`` is allowed only where one tile covers the scene: elsewhere the tiles' borders (their
+    outer 3/8 of the overlap count for nothing) would be blended in. ``sizes``: ``(name, height, width)``."""
+    t = aligned_tile(tile, align)
+    for name, h, w in sizes:
+        if not one_tile(h, w, tile, align):
+            raise RsadaptError(f"--overlap 0 needs one tile to cover the scene, but {name} is {h}x{w} and tiles are "
+                               f"{t} px (--tile {tile}); give --tile {max(h, w)} or more, or an overlap > 0 / auto")
+
+
+def check_range_width(disp_range, width: int, what: str = "the image", flag: str = "--disp-range") -> None:
+    """Refuse a disparity range reaching beyond the image: with the sign convention of this package (the
+    left pixel x is at x − d in the right image) a disparity of magnitude above the width ``W`` sends every
+    pixel outside the other view, so each end must satisfy −W ≤ dmin and dmax ≤ W (the span may be up to
+    2W: a signed range [−W, W] searches both directions over the whole image). Such a range only adds
+    candidates that can never match, at the cost of the whole cost volume."""
+    if disp_range is None:
+        return
+    dmin, dmax = (int(v) for v in disp_range)
+    width = int(width)
+    if dmin < -width or dmax > width:
+        raise RsadaptError(f"{flag} {dmin} {dmax} is wider than {what}, {width} px wide: |dmin| and |dmax| must "
+                           f"be at most the width (a disparity beyond ±{width} px maps every pixel outside the "
+                           f"other view); narrow the range to [{max(dmin, -width)}, {min(dmax, width)}] or less")
 
 
 def model_divisor(model) -> int:
@@ -164,13 +208,56 @@ def overlap_for_reach(reach: int, align: int = 1) -> int:
 def auto_overlap(model, tile: int, *, warn: bool = True) -> int:
     """``--overlap auto``: the overlap from the measured border reach of ``model``, capped at half a tile
     (with a warning: the model then cannot be tiled exactly)."""
+    overlap, note = auto_overlap_note(model, tile)
+    if note and warn:
+        print(f"rsadapt: warning: {note}; using --overlap {overlap}", file=sys.stderr)
+    return overlap
+
+
+# measured overlaps per model, tile, and the identity and version of its weights (an optimiser step or a
+# load_state_dict changes the versions, so a changed model is measured again)
+_AUTO_CACHE: dict = {}
+
+
+def _weights_key(model) -> tuple:
+    tensors = list(model.state_dict(keep_vars=True).values())
+    return tuple((t.data_ptr(), getattr(t, "_version", 0), tuple(t.shape)) for t in tensors if hasattr(t, "data_ptr"))
+
+
+def auto_overlap_note(model, tile: int) -> tuple[int, str | None]:
+    """``(overlap, note)`` of ``--overlap auto`` (see :func:`auto_overlap`); ``note`` says why it is capped at
+    half a tile, None when the measured reach fits. Measured once per model, tile and weights in a process."""
+    import weakref
+
+    key = (id(model), int(tile), _weights_key(model))
+    hit = _AUTO_CACHE.get(key)
+    if hit is not None and hit[0]() is model:
+        return hit[1]
     probe = min(max(tile, 128), 512)
     reach = border_reach(model, size=probe)
     overlap = overlap_for_reach(reach, model_divisor(model))
+    note = None
     if reach >= probe // 2 or overlap >= tile:
         overlap = tile // 2
-        if warn:
-            print(f"rsadapt: warning: the tile border moves this model's output over >= {reach} px (a global "
-                  f"operation or a very deep aggregation); tiles cannot match a whole-image run exactly; "
-                  f"using --overlap {overlap}", file=sys.stderr)
-    return overlap
+        note = (f"the tile border moves this model's output over >= {reach} px (a global operation or a very deep "
+                f"aggregation); tiles cannot match a whole-image run exactly")
+    try:
+        ref = weakref.ref(model)
+    except TypeError:  # pragma: no cover - every nn.Module takes weak references
+        return overlap, note
+    if len(_AUTO_CACHE) > 64:
+        _AUTO_CACHE.clear()
+    _AUTO_CACHE[key] = (ref, (overlap, note))
+    return overlap, note
+
+
+def resolve_overlap(model, tile: int, overlap, sizes, *, warn: bool = True) -> int:
+    """The overlap in px a run over scenes of ``sizes`` (``(height, width)`` pairs) uses: an int as given;
+    ``"auto"`` / None measured on the model (:func:`auto_overlap`) only when some scene needs more than one
+    tile — a scene that is one tile has no seam, and 0 is then used (the same output whatever the overlap)."""
+    if overlap is not None and overlap != "auto":
+        return int(overlap)
+    align = model_divisor(model)
+    if all(one_tile(h, w, tile, align) for h, w in sizes):
+        return 0
+    return auto_overlap(model, tile, warn=warn)

@@ -23,7 +23,8 @@ import numpy as np
 from ..errors import RsadaptError
 from ..utils import OutputError, OutputSet, check_output, make_temp_beside, os_reason, output_error
 from .confidence import lr_products
-from .geometry import DEFAULT_OVERLAP, DEFAULT_TILE, row_bands
+from .geometry import DEFAULT_TILE, PREDICT_OVERLAP, resolve_overlap, row_bands
+from .lease import FolderLease, output_folders
 from .tiling import OUTPUT_NODATA, TiledPredictor, count_nonfinite, data_mask, read_rows
 
 WRITE_TILE = 256
@@ -235,11 +236,95 @@ def tiles_of(rows_of, product: str, height: int, width: int, dtype) -> Iterator[
 
 
 def georef_of(path: Path) -> dict:
-    if Path(path).suffix.lower() not in (".tif", ".tiff"):
+    """The georeference an output carries from its input: a TIFF's tags, or for JPEG2000, NITF, VRT and the
+    other GDAL formats the tags GDAL writes for them (CRS, transform or GCPs, RPCs); {} for PNG, PFM, NPZ."""
+    from ..io._common import GDAL_SUFFIXES
+
+    if Path(path).suffix.lower() not in (".tif", ".tiff") + GDAL_SUFFIXES:
         return {}
     from ..io import read_georef
 
     return read_georef(path)
+
+
+def check_georef_pair(left_path, right_path) -> None:
+    """A one-line error when both views carry a CRS and the two differ (a pair from two projections, or the
+    wrong right image): the rows of the two views would not be the same ground lines."""
+    from ..io.gdal import crs_of_georef
+
+    left_crs, right_crs = crs_of_georef(georef_of(left_path)), crs_of_georef(georef_of(right_path))
+    if left_crs is None or right_crs is None or left_crs == right_crs:
+        return
+    raise RsadaptError(f"left image {left_path} is in {_crs_name(left_crs)} but right image {right_path} is in "
+                       f"{_crs_name(right_crs)}: the two views of a pair must share one CRS")
+
+
+def _crs_name(crs) -> str:
+    try:
+        epsg = crs.to_epsg()
+    except Exception:  # noqa: BLE001 - a CRS without an EPSG code
+        epsg = None
+    if epsg:
+        return f"EPSG:{epsg}"
+    text = " ".join(str(crs.to_string() if hasattr(crs, "to_string") else crs).split())
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+GIB = 2 ** 30
+
+
+def buffer_bytes(outputs: SceneOutputs, height: int, width: int) -> int:
+    """Disk the accumulators of one scene take beside its output: one float32 map per predicted view (left;
+    right with a right view or the left-right check; the network confidence with the check) and the weights."""
+    maps = 2 + int(outputs.needs_right) + int(outputs.needs_lr)
+    return maps * int(height) * int(width) * 4
+
+
+def product_bytes(outputs: SceneOutputs, height: int, width: int) -> int:
+    """The outputs' pixels uncompressed (their most on disk, and the size of the band files of a run in bands)."""
+    return sum(np.dtype(PRODUCTS[name][0]).itemsize for name, _ in outputs.items()) * int(height) * int(width)
+
+
+def free_bytes(folder) -> int | None:
+    """Free space (bytes) of the file system holding ``folder`` (or its nearest existing parent)."""
+    import shutil
+
+    folder = Path(os.path.abspath(folder))
+    while not folder.exists() and folder.parent != folder:
+        folder = folder.parent
+    try:
+        return int(shutil.disk_usage(folder).free)
+    except OSError:
+        return None
+
+
+def _size(n: int) -> str:
+    if n >= GIB / 10:
+        return f"{n / GIB:.2f} GiB"
+    return f"{n / 2 ** 20:.1f} MiB" if n >= 2 ** 20 else f"{n / 1024:.1f} KiB"
+
+
+def check_disk_space(folder, need: int, what: str, *, then: int = 0, then_what: str = "", warn: bool = True) -> None:
+    """Refuse, before any work, a scene whose temp files (``need`` bytes: the accumulators, or the band files
+    of a run in bands) do not fit in the free space of ``folder``; warn (one line) when the uncompressed
+    outputs written after them (``then`` bytes) may not fit either."""
+    free = free_bytes(folder)
+    if free is None:
+        return
+    if need > free:
+        raise OutputError(f"not enough disk space in {folder} for {what}: {_size(need)} needed, {_size(free)} "
+                          f"free; free some space or predict into another folder")
+    if warn and then and need + then > free:
+        print(f"rsadapt: warning: {folder} has {_size(free)} free: {what} take {_size(need)} and {then_what} up "
+              f"to {_size(then)} more (uncompressed); the run may fail for lack of space", file=sys.stderr)
+
+
+def check_scene_disk(outputs: SceneOutputs, height: int, width: int, left_path, *, warn: bool = True) -> None:
+    """:func:`check_disk_space` of one scene predicted by :func:`predict_scene`."""
+    maps = buffer_bytes(outputs, height, width) // (4 * int(height) * int(width))
+    check_disk_space(outputs.disp.parent, buffer_bytes(outputs, height, width),
+                     f"the prediction buffers of the {height}x{width} scene {left_path} ({maps} float32 maps)",
+                     then=product_bytes(outputs, height, width), then_what="its outputs", warn=warn)
 
 
 def write_products(outputs: SceneOutputs, rows_of, height: int, width: int, left_path, right_path) -> None:
@@ -288,30 +373,50 @@ def product_spec(model, outputs: SceneOutputs, left_nodata, right_nodata, lr_thr
 
 
 def predict_scene(model, left_path, right_path, out_path, *, right_out=None, confidence_out=None, validity_out=None,
-                  tile: int = DEFAULT_TILE, overlap: int = DEFAULT_OVERLAP, ramp: str = "linear", device=None,
+                  tile: int = DEFAULT_TILE, overlap: int | str = PREDICT_OVERLAP, ramp: str = "linear", device=None,
                   progress: bool | None = None, nodata: float | None = None,
                   lr_threshold: float = 1.0, tta=()) -> dict[str, Any]:
     """Predict the left disparity of a scene into a float32 GeoTIFF; with ``right_out`` also the right
     view, with ``confidence_out`` / ``validity_out`` the confidence map and validity bitmask
     (:mod:`rsadapt.predict.confidence`; they need the right view, predicted for them).
 
-    The outputs carry the left image's georeference tags (the right output the right image's), have
+    The outputs carry the left image's georeference (the right output the right image's; GeoTIFF,
+    JPEG2000, VRT...: CRS, transform or GCPs, RPCs; two views in different CRSs are refused), have
     nodata −999 wherever the view holds no data (all bands 0, or ``nodata`` / the file's GDAL_NODATA),
-    and are computed tile by tile with bounded memory; ``tta``: test-time steps per tile (:mod:`rsadapt.tta`,
-    the left view). Returns a summary (size, tiles, seconds, Mpx/s).
+    and are computed tile by tile with bounded memory; ``overlap``: px, or ``"auto"`` (the default:
+    measured on the model when the scene needs more than one tile); ``tta``: test-time steps per tile
+    (:mod:`rsadapt.tta`, the left view). Before any work the free disk beside the output is checked
+    against the scene's accumulators (float32 maps of the scene, :func:`buffer_bytes`). Returns a summary
+    (size, tiles, seconds, Mpx/s).
     """
+    with FolderLease(output_folders([out_path, right_out, confidence_out, validity_out])) as lease:
+        return _predict_scene(model, left_path, right_path, out_path, right_out=right_out,
+                              confidence_out=confidence_out, validity_out=validity_out, tile=tile, overlap=overlap,
+                              ramp=ramp, device=device, progress=progress, nodata=nodata,
+                              lr_threshold=lr_threshold, tta=tta, lease=lease)
+
+
+def _predict_scene(model, left_path, right_path, out_path, *, right_out, confidence_out, validity_out, tile, overlap,
+                   ramp, device, progress, nodata, lr_threshold, tta, lease) -> dict[str, Any]:
     from ..io import open_raster
 
     left_path, right_path = Path(left_path), Path(right_path)
     outputs = SceneOutputs(Path(out_path), *(Path(p) if p is not None else None
                                              for p in (right_out, confidence_out, validity_out)))
     check_scene_outputs(left_path, right_path, outputs)
+    for folder in output_folders(p for _, p in outputs.items()):  # the ones check_scene_outputs created
+        lease.add(folder)
     left_nodata, right_nodata = input_nodata(left_path, nodata), input_nodata(right_path, nodata)
-    tiler = TiledPredictor(model, tile=tile, overlap=overlap, ramp=ramp, device=device, progress=progress, tta=tta)
-    spec = product_spec(model, outputs, left_nodata, right_nodata, lr_threshold)
     start = time.perf_counter()
     with open_raster(left_path) as left, open_raster(right_path) as right:
         h, w = check_pair(left_path, right_path, left, right)
+        check_georef_pair(left_path, right_path)
+        if overlap is None or overlap == "auto":
+            overlap = resolve_overlap(model, tile, overlap, [(h, w)])
+        tiler = TiledPredictor(model, tile=tile, overlap=overlap, ramp=ramp, device=device, progress=progress,
+                               tta=tta)
+        spec = product_spec(model, outputs, left_nodata, right_nodata, lr_threshold)
+        check_scene_disk(outputs, h, w, left_path)
         warn_nonfinite(left_path, left)
         warn_nonfinite(right_path, right)
         views = ("left",) + (("right",) if outputs.needs_right else ()) + (("confidence",) if outputs.needs_lr else ())

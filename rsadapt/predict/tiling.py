@@ -4,12 +4,15 @@ accumulator.
 
 Tiles are blended with the weights of :mod:`rsadapt.predict.geometry` (zero where a tile saw its own
 border), which makes the result match a whole-image run of the same model when 3/8 · overlap exceeds the
-reach of a tile border. The default 128 px keeps 48 px: enough for compact networks (the 2048² test model
-matches the whole image within 0.05 px). Networks with a deep 1/16-scale cost aggregation reach further
-(hmsmnet_tiny: a 10-σ impulse still moves the output by 0.01 px 90 px away), so raise ``--overlap`` to
-256–512 for them. A network with a *global* operation (HMSMNet's squeeze-excitation fusion averages over
-the whole image) can never be tiled exactly: with 512 px tiles and 256 px overlap its tiled output differs
-by up to ~0.15 px.
+reach of a tile border. This class's fixed default of 128 px keeps 48 px: enough for compact networks (the
+2048² test model matches the whole image within 0.05 px). Networks with a deep 1/16-scale cost aggregation
+reach further (hmsmnet_tiny: a 10-σ impulse still moves the output by 0.01 px 90 px away), which is why
+``rsadapt predict``, :func:`rsadapt.predict.predict_scene` and ``rsadapt.predict`` default to
+``overlap="auto"`` (:func:`rsadapt.predict.geometry.resolve_overlap`: the reach measured on the model).
+A network with a *global* operation (HMSMNet's squeeze-excitation fusion averages over the whole image)
+can never be tiled exactly; ``auto`` then takes half a tile (hmsmnet_lite.synth on a 1536² scene in
+1024 px tiles: mean |tiled − whole| 0.043 px with 128 px, 0.036 px with auto's 512 px; largest 3.4 px
+and 0.50 px).
 
 Per-image normalisation (``"image"`` cards) is computed over the **scene**, not per tile — otherwise each
 tile would get its own gain/offset and the seams would show; the tiles are z-scored with the scene's
@@ -74,14 +77,16 @@ def data_mask(window: np.ndarray, nodata: float | None = None) -> np.ndarray:
     return mask
 
 
-def finite_or_zero(window: np.ndarray) -> np.ndarray:
-    """``window`` (H×W×C float) with every pixel that has a NaN / Inf band set to 0 in all bands: such a
-    pixel is nodata (the network never sees the non-finite value, which would spread over the whole
-    prediction through convolutions and normalisation)."""
-    if not np.issubdtype(window.dtype, np.floating):
-        return window
-    bad = ~np.all(np.isfinite(window), axis=-1)
-    if bad.any():
+def finite_or_zero(window: np.ndarray, nodata: float | None = None) -> np.ndarray:
+    """``window`` (H×W×C) with every pixel that has a NaN / Inf band, or every band equal to ``nodata``,
+    set to 0 in all bands: such a pixel is nodata, like a black-border one (the network never sees the
+    value, which would spread over the whole prediction through convolutions and enter the per-image
+    statistics of the normalisation)."""
+    bad = ~np.all(np.isfinite(window), axis=-1) if np.issubdtype(window.dtype, np.floating) else None
+    if nodata is not None and math.isfinite(float(nodata)) and float(nodata) != 0.0:
+        declared = np.all(window == nodata, axis=-1)
+        bad = declared if bad is None else bad | declared
+    if bad is not None and bad.any():
         window = window.copy() if not window.flags.writeable else window
         window[bad] = 0
     return window
@@ -97,16 +102,14 @@ def count_nonfinite(raster, rows: int = 512) -> int:
     return bad
 
 
-def band_sums(raster, bands) -> list[tuple[int, np.ndarray, np.ndarray]]:
+def band_sums(raster, bands, nodata: float | None = None) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Per row band ((y0, y1) pairs), ``(count, per-band sum, per-band sum of squares)`` of the pixels
-    with any non-zero band (NaN / Inf pixels of float images are nodata): the parts of
-    :func:`scene_band_stats`, which processes can compute over their own rows."""
+    that hold data (:func:`data_mask`: any non-zero band, all finite, not every band ``nodata``): the parts
+    of :func:`scene_band_stats`, which processes can compute over their own rows."""
     parts = []
     for y0, y1 in bands:
         win = read_rows(raster, y0, y1)
-        m = np.any(win != 0, axis=-1)
-        if np.issubdtype(win.dtype, np.floating):
-            m &= np.all(np.isfinite(win), axis=-1)
+        m = data_mask(win, nodata)
         vals = win[m].astype(np.float64)
         parts.append((int(vals.shape[0]), vals.sum(axis=0), np.square(vals).sum(axis=0)))
     return parts
@@ -124,10 +127,11 @@ def stats_from_sums(parts, channels: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.sqrt(np.maximum(total_sq / count - mean ** 2, 0.0))
 
 
-def scene_band_stats(raster, rows: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """Per-band mean and std over the pixels with any non-zero band — exactly what ``image``
-    normalisation (:func:`rsadapt.adapter.image_zscore`) computes on a whole image — streamed in row bands."""
-    return stats_from_sums(band_sums(raster, row_bands(raster.shape[0], rows)), raster.shape[2])
+def scene_band_stats(raster, rows: int = 512, nodata: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-band mean and std over the pixels that hold data (any non-zero band, finite, not ``nodata``) —
+    exactly what ``image`` normalisation (:func:`rsadapt.adapter.image_zscore`) computes on a whole image
+    once nodata pixels are zeroed (:func:`finite_or_zero`) — streamed in row bands."""
+    return stats_from_sums(band_sums(raster, row_bands(raster.shape[0], rows), nodata), raster.shape[2])
 
 
 # -- memory ---------------------------------------------------------------------------------------------
@@ -301,7 +305,7 @@ class TiledPredictor:
         if left.shape[2] != right.shape[2]:
             raise RsadaptError(f"left and right images differ in band count: {left.shape[2]} vs {right.shape[2]}")
         if norm is None and _uses_image_normalization(self.model):
-            norm = self.scene_norm(left, right)
+            norm = self.scene_norm(left, right, left_nodata, right_nodata)
         tile_rows = self.tile_rows(h)
         picked = list(range(len(tile_rows))) if rows is None else sorted(set(rows))
         windows = self.windows(h, w, picked)
@@ -319,7 +323,7 @@ class TiledPredictor:
         order = [(index, win) for index in picked for win in by_row[index]]
         def prepare(win):
             with self.read_lock:
-                return self._prepare(left, right, win, left_nodata, norm)
+                return self._prepare(left, right, win, left_nodata, norm, right_nodata)
 
         tiles = _prefetched(order, prepare, self.prefetch)
         with bypass, tqdm(total=len(windows), desc="tiles", unit="tile", disable=disable) as bar:
@@ -334,22 +338,25 @@ class TiledPredictor:
                 if on_row_done is not None and (position + 1 == len(order) or order[position + 1][0] != index):
                     on_row_done(index)
 
-    def scene_norm(self, left, right) -> _SceneNorm | None:
-        """The scene statistics ``run`` normalises tiles with (None when the card does not normalise per image)."""
+    def scene_norm(self, left, right, left_nodata: float | None = None,
+                   right_nodata: float | None = None) -> _SceneNorm | None:
+        """The scene statistics ``run`` normalises tiles with (None when the card does not normalise per
+        image), over each view's pixels with data (its nodata value, NaN / Inf and black borders excluded)."""
         if not _uses_image_normalization(self.model):
             return None
-        return _SceneNorm(scene_band_stats(left), scene_band_stats(right))
+        return _SceneNorm(scene_band_stats(left, nodata=left_nodata), scene_band_stats(right, nodata=right_nodata))
 
     @staticmethod
-    def _prepare(left, right, window, left_nodata, norm) -> tuple[np.ndarray, np.ndarray] | None:
-        """The network's input of one window (read, NaN / Inf zeroed, z-scored), or None for a nodata tile."""
+    def _prepare(left, right, window, left_nodata, norm, right_nodata=None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The network's input of one window (read, nodata and NaN / Inf zeroed, z-scored), or None for a
+        nodata tile."""
         y0, y1, x0, x1 = window
         lw = finite_or_zero(np.asarray(left.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1)
-                            .astype(np.float32))
+                            .astype(np.float32), left_nodata)
         if not data_mask(lw, left_nodata).any():
             return None
         rw = finite_or_zero(np.asarray(right.read_window(y0, y1, x0, x1)).reshape(y1 - y0, x1 - x0, -1)
-                            .astype(np.float32))
+                            .astype(np.float32), right_nodata)
         if norm is not None:
             lw, rw = _zscore(lw, norm.left), _zscore(rw, norm.right)
         return lw, rw

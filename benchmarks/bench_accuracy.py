@@ -44,6 +44,7 @@ from rsadapt.metrics import MetricAccumulator  # noqa: E402
 from rsadapt.tta import predict_with_tta  # noqa: E402
 
 LOTO_DIR = ROOT / "benchmarks" / "loto"
+REAL_DIR = ROOT / "benchmarks" / "real"  # run_real.py's models (trained on real unlabelled pairs only)
 SHARED_HINT = "us3d-jax"
 SGBM_GRID = [dict(block=b, p1=8, p2=p2, uniqueness=u, mode="hh", median=5)
              for b in (5, 7, 9) for p2 in (32, 96) for u in (5, 15)]
@@ -156,6 +157,9 @@ def main() -> None:
     ap.add_argument("--tta-models", default="*", help="fnmatch pattern of the zoo tags that get the --tta rows")
     ap.add_argument("--import-weights", default=str(ROOT.parent / "shared/weights"),
                     help="folder with the authors' published files to import and score ('' for none)")
+    ap.add_argument("--real", choices=("with", "only", "without"), default="without",
+                    help="rows for the models benchmarks/run_real.py trained on real unlabelled pairs "
+                         "(benchmarks/real/NAME/final)")
     ap.add_argument("--update-cards", action="store_true",
                     help="record each LOTO row in its zoo card's metrics ('us3d-jax LOTO')")
     args = ap.parse_args()
@@ -171,7 +175,7 @@ def main() -> None:
 
     zero = {s["meta"]["id"]: np.zeros(s["disp"].shape[-2:], np.float32) for s in tiles}
     rows.append(("zero prediction", score(zero, tiles), "-"))
-    if not args.no_sgbm and args.published != "only":
+    if not args.no_sgbm and args.published != "only" and args.real != "only":
         t0 = time.process_time()
         preds, chosen = sgbm_loto(tiles, log)
         rows.append((f"OpenCV SGBM {SGBM_RANGE}, LR check + fill (LOTO-tuned)", score(preds, tiles),
@@ -186,7 +190,20 @@ def main() -> None:
             log(f"  sgbm +valign {tid}: dy {dy:+.3f}")
         rows.append((f"OpenCV SGBM {SGBM_RANGE}, LR check + fill (LOTO-tuned) +valign", score(aligned, tiles), ""))
 
-    for tag in [t for t in zoo.list_tags() if fnmatch.fnmatchcase(t, args.models)]:
+    if args.real != "without":
+        for final in sorted(REAL_DIR.glob("*/final")):
+            info = json.loads((final / "timing.json").read_text()) if (final / "timing.json").is_file() else {}
+            how = info.get("manner", "?") + (f", teacher {info['teacher']}" if info.get("teacher") else "")
+            where = str(info.get("pairs", "")).split("us3d-unlabelled/")[-1].split("?")[0] or "?"
+            label = f"{final.parent.name}: {info.get('student', '?')} on real {where} pairs ({how})"
+            model = zoo.load_model(f"local-dir:{final}", pretrained=True).eval()
+            cpu = f"{info['cpu_seconds']:.0f}" if "cpu_seconds" in info else "n/a"
+            for steps in [(), ("valign",)]:
+                log(f"  {label} {'+'.join(steps) or 'plain'}")
+                rows.append((label + (f" +{'+'.join(steps)}" if steps else ""),
+                             score(predict_tiles(model, tiles, tta=steps), tiles), cpu if not steps else ""))
+    for tag in ([] if args.real == "only" else
+                [t for t in zoo.list_tags() if fnmatch.fnmatchcase(t, args.models)]):
         card = rsadapt.ModelCard.load(zoo.resolve(tag) / "card.json")
         if (args.published == "only") != bool(card.provenance):
             continue
@@ -235,7 +252,7 @@ def main() -> None:
     if args.vshift:
         vshift_table(tiles, args, log)
     if args.readme:
-        write_readme(rows, len(tiles), "published" if args.published == "only" else "")
+        write_readme(rows, len(tiles), "published" if args.published == "only" else "real" if args.real == "only" else "")
     if args.update_cards:
         update_cards(card_rows)
     if args.json:
@@ -268,6 +285,7 @@ def per_tile_lines(rows, markdown: bool) -> list[str]:
 
 
 COMMANDS = {"": "python benchmarks/bench_accuracy.py --tta --readme",
+            "real": "python benchmarks/bench_accuracy.py --real only --readme",
             "published": "python benchmarks/bench_accuracy.py --published only --tta --tta-models 'dsmnet.us3d' --readme"}
 
 
@@ -280,8 +298,11 @@ def write_readme(rows, n_tiles: int, section: str = "") -> None:
     start_mark, end_mark = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
     if start_mark not in text or end_mark not in text:
         sys.exit(f"bench_accuracy: README.md has no {start_mark} … {end_mark} markers")
-    protocol = ("zero-shot: the four tiles are in the authors' test split; + rsadapt adapt: label-free, on the "
-                "scored tile's pair alone" if section else "leave-one-tile-out")
+    protocol = {"": "leave-one-tile-out",
+                "published": "zero-shot: the four tiles are in the authors' test split; + rsadapt adapt: label-free, "
+                             "on the scored tile's pair alone",
+                "real": "models trained by benchmarks/run_real.py on real *unlabelled* pairs only (none of the four "
+                        "tiles, neither their images nor their LiDAR, was read: every tile is unseen)"}[section]
     lines = [start_mark, "",
              f"`{COMMANDS[section]}` on the {n_tiles} shared US3D tiles, {protocol} "
              "(D1: error > 3 px; train CPU: core-seconds, one thread):", "",
@@ -293,6 +314,8 @@ def write_readme(rows, n_tiles: int, section: str = "") -> None:
                      f"{px['epe']:.2f} | {100 * px['d1_abs3']:.1f} | {100 * px['bad1']:.1f} | {cpu} |")
     if section:
         lines += ["", "Per tile:", ""] + per_tile_lines(rows, markdown=True)
+    if section == "real":
+        lines += ["", "train CPU s: core-seconds of the teacher's pseudo labels plus the training, one thread."]
     lines += ["", end_mark]
     start, end = text.index(start_mark), text.index(end_mark) + len(end_mark)
     readme.write_text(text[:start] + "\n".join(lines) + text[end:])

@@ -144,13 +144,10 @@ TRANSLATIONS = {torch.ops.aten.cummax.default: _onnx_cummax, torch.ops.aten.cumm
 
 @contextlib.contextmanager
 def _tracing_backend():
-    """oneDNN off while tracing: its convolutions have no fake-tensor (meta) kernel, and the networks'
-    CPU fast paths call them directly when ``torch.backends.mkldnn.is_available()`` — so that reports
-    False too for the duration, and the networks take their portable path (plain ``F.conv*``)."""
-    from unittest import mock
-
-    with torch.backends.mkldnn.flags(enabled=False), \
-            mock.patch.object(torch.backends.mkldnn, "is_available", lambda: False):
+    """oneDNN off while tracing: its convolutions have no fake-tensor (meta) kernel. PyTorch's switch is
+    enough — the networks' CPU fast paths follow it (:mod:`rsadapt.nn.fastpath`) and take their portable
+    path (plain ``F.conv*``)."""
+    with torch.backends.mkldnn.flags(enabled=False):
         yield
 
 

@@ -11,11 +11,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from rsadapt.nn import single_output_conv3d
-from rsadapt.nn.fastpath import tensor_key
-
-
-def _onednn(x: torch.Tensor) -> bool:
-    return x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
+from rsadapt.nn.fastpath import (conv_add, conv_transpose_pointwise, folded_cached, mkldnn_conv,
+                                  onednn_enabled as _onednn)
 
 
 def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, add: torch.Tensor | None = None) -> torch.Tensor:
@@ -33,11 +30,8 @@ def conv3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, padding, add: to
             if weight.shape[0] == 1 and add is None and tuple(stride) == (1, 1, 1):
                 return single_output_conv3d(x, weight, bias, padding)
             if add is not None:
-                return torch.ops.mkldnn._convolution_pointwise.binary(
-                    x, add.contiguous(memory_format=cl), weight.contiguous(memory_format=cl), bias, list(padding),
-                    list(stride), [1, 1, 1], 1, "add", None, None, [], None)
-        out = torch.ops.aten.mkldnn_convolution(x, weight.contiguous(memory_format=cl), bias, list(padding),
-                                                list(stride), [1, 1, 1], 1)
+                return conv_add(x, add, weight, bias, padding, stride, [1, 1, 1], 1)
+        out = mkldnn_conv(x, weight, bias, padding, stride, [1, 1, 1], 1)
     else:
         out = F.conv3d(x, weight, bias, stride, padding)
     return out if add is None else out + add
@@ -47,10 +41,7 @@ def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias, stride, paddin
     """Transposed 3D convolution; at inference on CPU through oneDNN (PyTorch's own path for these
     shapes is its slow reference kernel). oneDNN's op has no autograd, so training keeps PyTorch's."""
     if _onednn(x) and not torch.is_grad_enabled():
-        cl = torch.channels_last_3d
-        return torch.ops.mkldnn._convolution_transpose_pointwise(
-            x.contiguous(memory_format=cl), weight, bias, list(padding), list(output_padding), list(stride),
-            [1, 1, 1], 1, "none", [], "")
+        return conv_transpose_pointwise(x, weight, bias, padding, output_padding, stride, [1, 1, 1], 1)
     return F.conv_transpose3d(x, weight, bias, stride, padding, output_padding)
 
 
@@ -109,35 +100,6 @@ class Mish(nn.Module):
         return mish(x, inplace=True)
 
 
-def _folded(conv_weight: torch.Tensor, bn: nn.modules.batchnorm._BatchNorm, out_dim: int = 0):
-    """Conv weight and bias with an eval-mode BatchNorm folded in (one pass over the output, not two)."""
-    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    shape = [1] * conv_weight.dim()
-    shape[out_dim] = -1
-    return conv_weight * scale.view(shape), bn.bias - bn.running_mean * scale
-
-
-def _folded_cached(owner: nn.Module, conv_weight: torch.Tensor, bn: nn.modules.batchnorm._BatchNorm,
-                   out_dim: int = 0, memory_format=torch.contiguous_format, transform=None):
-    """:func:`_folded`, kept between calls without autograd (inference): recomputed when any of the
-    five tensors is replaced or changed in place (``load_state_dict``, an optimiser step, ``.to()``),
-    which their storage address and version counter tell. With autograd (eval-mode BN under training,
-    e.g. frozen BN) it is folded afresh, so gradients reach the weights."""
-    if torch.is_grad_enabled():
-        return _folded(conv_weight, bn, out_dim)
-    parts = (conv_weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-    key = tuple(tensor_key(t) for t in parts) + (bn.eps, memory_format, transform)
-    cached = owner.__dict__.get("_folded_cache")
-    if cached is None or cached[0] != key:
-        with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable
-            weight, bias = _folded(conv_weight, bn, out_dim)
-            if transform is not None:
-                weight, bias = transform(weight, bias)
-            cached = (key, weight.contiguous(memory_format=memory_format), bias)
-        owner.__dict__["_folded_cache"] = cached
-    return cached[1], cached[2]
-
-
 class Conv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return conv3d(x, self.weight, self.bias, self.stride, self.padding)
@@ -154,13 +116,11 @@ class ConvBN2d(nn.Sequential):
             out = bn(conv(x))
             return out if add is None else out + add
         fast = _onednn(x)  # oneDNN takes channels-last weights; other paths keep the input's layout
-        weight, bias = _folded_cached(self, conv.weight, bn,
+        weight, bias = folded_cached(self, conv.weight, bn,
                                       memory_format=torch.channels_last if fast else torch.contiguous_format)
         if (add is not None and not torch.is_grad_enabled() and fast and conv.groups == 1
                 and x.is_contiguous(memory_format=torch.channels_last)):
-            return torch.ops.mkldnn._convolution_pointwise.binary(
-                x, add.contiguous(memory_format=torch.channels_last), weight, bias, list(conv.padding),
-                list(conv.stride), list(conv.dilation), 1, "add", None, None, [], None)
+            return conv_add(x, add, weight, bias, conv.padding, conv.stride, conv.dilation, 1)
         out = F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation)
         return out if add is None else out + add
 
@@ -171,7 +131,7 @@ class ConvBN3d(nn.Sequential):
         if bn.training:
             out = bn(conv(x))
             return out if add is None else out + add
-        weight, bias = _folded_cached(self, conv.weight, bn, memory_format=torch.channels_last_3d)
+        weight, bias = folded_cached(self, conv.weight, bn, memory_format=torch.channels_last_3d)
         return conv3d(x, weight, bias, conv.stride, conv.padding, add=add)
 
 
@@ -182,7 +142,7 @@ class DeconvBN3d(nn.Sequential):
         deconv, bn = self[0], self[1]
         if bn.training:
             return bn(deconv(x))
-        weight, bias = _folded_cached(self, deconv.weight, bn, out_dim=1)  # transposed weights are in×out×k…
+        weight, bias = folded_cached(self, deconv.weight, bn, out_dim=1)  # transposed weights are in×out×k…
         return conv_transpose3d(x, weight, bias, deconv.stride, deconv.padding, deconv.output_padding)
 
 
@@ -290,13 +250,12 @@ class UpConv(nn.Sequential):
                 or tuple(conv.stride) != (1, 1) or tuple(conv.dilation) != (1, 1)
                 or conv.padding_mode != "zeros" or up.scale_factor not in (2, 2.0) or up.mode != "nearest"):
             return act(conv_bn_(up(x)))
-        weight, bias = _folded_cached(self, conv.weight, bn, memory_format=torch.channels_last,
+        weight, bias = folded_cached(self, conv.weight, bn, memory_format=torch.channels_last,
                                       transform=_phase_weights)
         n, _, h, w = x.shape
         out_ch = conv.out_channels
         # padding 1 around a 2×2 kernel: output (i + a, j + b) of phase (a, b) is its value at (i, j)
-        phases = torch.ops.aten.mkldnn_convolution(x.contiguous(memory_format=torch.channels_last), weight, bias,
-                                                   [1, 1], [1, 1], [1, 1], 1).permute(0, 2, 3, 1)
+        phases = mkldnn_conv(x, weight, bias, [1, 1], [1, 1], [1, 1], 1).permute(0, 2, 3, 1)
         out = x.new_empty(n, h, 2, w, 2, out_ch)
         for a in (0, 1):
             for b in (0, 1):

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rsadapt.nn.fastpath import ConvBnAct, folded_cached, fused_conv, onednn_inference
 from rsadapt.nn.tf_ops import Conv2dSame, Conv3dSame, ConvTranspose3dSame, batch_norm, resize_bilinear
 
 # keras.layers.LeakyReLU() default (tf.keras 2.x): alpha = 0.3.
@@ -31,7 +32,7 @@ def conv_bn(in_ch: int, out_ch: int, kernel, stride: int = 1, dilation: int = 1,
         layers.append(nn.ReLU(inplace=True))
     elif act == "leaky":
         layers.append(nn.LeakyReLU(KERAS_LEAKY_SLOPE, inplace=True))
-    return nn.Sequential(*layers)
+    return ConvBnAct(*layers)
 
 
 def _native_3d_path(x: torch.Tensor) -> bool:
@@ -78,15 +79,29 @@ def conv3d_bn(in_ch: int, out_ch: int, kernel=3, stride: int = 1, transposed: bo
     """Keras ``Sequential([Conv3D or Conv3DTranspose(use_bias=False, 'same'), BatchNormalization(),
     LeakyReLU()])``."""
     cls = ConvTranspose3dSame if transposed else PlanarConv3d
-    return nn.Sequential(cls(in_ch, out_ch, kernel, stride=stride, bias=False), batch_norm(out_ch, 3),
-                         nn.LeakyReLU(KERAS_LEAKY_SLOPE, inplace=True))
+    return ConvBnAct(cls(in_ch, out_ch, kernel, stride=stride, bias=False), batch_norm(out_ch, 3),
+                     nn.LeakyReLU(KERAS_LEAKY_SLOPE, inplace=True))
+
+
+class FactorizedConv3d(nn.Sequential):
+    """``Sequential(conv (3,1,1), conv (1,3,3), BN, LeakyReLU)``; at inference the first conv and the
+    second with BN folded and the activation fused run as two oneDNN primitives on channels-last volumes
+    (:mod:`rsadapt.nn.fastpath`), elsewhere the layers in turn."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv_d, conv_hw, bn, act = self
+        if bn.training or not onednn_inference(x):
+            return act(bn(conv_hw(conv_d(x))))
+        weight, bias = folded_cached(self, conv_hw.weight, bn, 0, memory_format=torch.channels_last_3d)
+        y = fused_conv(x, conv_d, conv_d.weight, None, None, 0.0)
+        return fused_conv(y, conv_hw, weight, bias, "leaky", float(act.negative_slope))
 
 
 def factorized_conv3d(in_ch: int, out_ch: int) -> nn.Sequential:
     """A 3×3×3 conv factorized as (3,1,1) along D then (1,3,3) in H×W, one BN and LeakyReLU after both."""
-    return nn.Sequential(PlanarConv3d(in_ch, out_ch, (3, 1, 1), bias=False),
-                         PlanarConv3d(out_ch, out_ch, (1, 3, 3), bias=False),
-                         batch_norm(out_ch, 3), nn.LeakyReLU(KERAS_LEAKY_SLOPE, inplace=True))
+    return FactorizedConv3d(PlanarConv3d(in_ch, out_ch, (3, 1, 1), bias=False),
+                            PlanarConv3d(out_ch, out_ch, (1, 3, 3), bias=False),
+                            batch_norm(out_ch, 3), nn.LeakyReLU(KERAS_LEAKY_SLOPE, inplace=True))
 
 
 class ResBlock(nn.Module):
@@ -98,6 +113,10 @@ class ResBlock(nn.Module):
         self.conv2 = conv_bn(channels, channels, 3, dilation=dilation, act=None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.conv2[1].training and onednn_inference(x):  # the sum and the ReLU fused into conv2
+            conv, bn = self.conv2[0], self.conv2[1]
+            weight, bias = folded_cached(self.conv2, conv.weight, bn, 0, memory_format=torch.channels_last)
+            return fused_conv(self.conv1(x), conv, weight, bias, "relu", 0.0, add=x)
         return torch.relu(self.conv2(self.conv1(x)) + x)
 
 

@@ -16,8 +16,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from rsadapt.nn import single_output_conv3d
-from rsadapt.nn.fastpath import tensor_key
-from rsadapt.nn.tf_ops import KERAS_BN_EPS, Conv2dSame, Conv3dSame, pad_same
+from rsadapt.nn.fastpath import ConvBnAct, folded_cached, fused_conv, onednn_inference
+from rsadapt.nn.tf_ops import KERAS_BN_EPS, Conv2dSame, Conv3dSame
 
 # The authors' Keras code uses LeakyReLU(0.2) in the 3D part, ReLU in the 2D features, and Keras's
 # default LeakyReLU (slope 0.3) in the refinement.
@@ -31,81 +31,13 @@ GRADIENTS = ("authors", "central")
 AUTHORS_OUTSIDE = -1.0
 
 
-def _conv_input(conv: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, list[int]]:
-    """``x`` and the padding to hand a conv primitive: a Keras 'same' conv pads ``x`` itself."""
-    if isinstance(conv, (Conv2dSame, Conv3dSame)):
-        return pad_same(x, conv.kernel_size, conv.stride, conv.dilation), [0] * len(conv.kernel_size)
-    return x, list(conv.padding)
-
-
-def _onednn_inference(x: torch.Tensor) -> bool:
-    """CPU float32 without autograd: the convs run fused through oneDNN (see :func:`fused_conv`)."""
-    return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32
-            and torch.backends.mkldnn.is_available())
-
-
-def _folded(owner: nn.Module, conv: nn.Module, bn: nn.modules.batchnorm._BatchNorm, out_dim: int):
-    """Conv weight and bias with the eval-mode BN folded in, cached on ``owner`` until one of the
-    tensors is replaced or changed in place (storage address and version counter)."""
-    parts = (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-    key = tuple(tensor_key(t) for t in parts) + (bn.eps,)
-    cached = owner.__dict__.get("_folded_cache")
-    if cached is None or cached[0] != key:
-        with torch.inference_mode(False), torch.no_grad():  # ordinary tensors: the module stays copyable
-            scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-            shape = [1] * conv.weight.dim()
-            shape[out_dim] = -1
-            weight = conv.weight * scale.view(shape)
-            if weight.dim() == 5 and out_dim == 0:
-                weight = weight.contiguous(memory_format=torch.channels_last_3d)
-            cached = (key, weight, bn.bias - bn.running_mean * scale)
-        owner.__dict__["_folded_cache"] = cached
-    return cached[1], cached[2]
-
-
-def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act: str | None, slope: float,
-               add: torch.Tensor | None = None) -> torch.Tensor:
-    """Inference conv (2D, 3D or transposed 3D) + optional residual ``add`` + activation as one oneDNN
-    primitive on channels-last maps; the output stays channels-last.
-
-    PyTorch's own dispatch sends small volumes (batch 1, N·C·D·H ≤ 20480: every 3D conv of
-    ``hmsmnet_lite`` and the coarse ones of ``hmsmnet``) and all transposed 3D convs to its native
-    kernels, 5–10× slower than oneDNN, and runs BN and the activation as separate passes."""
-    fmt = torch.channels_last_3d if x.dim() == 5 else torch.channels_last
-    x, padding = _conv_input(conv, x)
-    x = x.contiguous(memory_format=fmt)
-    attr, scalars = {"relu": ("relu", []), "leaky": ("leaky_relu", [slope]), None: ("none", [])}[act]
-    if isinstance(conv, nn.ConvTranspose3d):
-        if add is not None:
-            raise ValueError("fused_conv: no residual for a transposed conv")
-        return torch.ops.mkldnn._convolution_transpose_pointwise(
-            x, weight, bias, list(conv.padding), list(conv.output_padding), list(conv.stride), list(conv.dilation),
-            conv.groups, attr, scalars, "")
-    weight = weight.contiguous(memory_format=fmt)
-    if add is not None:
-        return torch.ops.mkldnn._convolution_pointwise.binary(
-            x, add.contiguous(memory_format=fmt), weight, bias, padding, list(conv.stride),
-            list(conv.dilation), conv.groups, "add", None, None if act is None else attr, scalars, "")
-    return torch.ops.mkldnn._convolution_pointwise(x, weight, bias, padding, list(conv.stride),
-                                                   list(conv.dilation), conv.groups, attr, scalars, "")
-
-
-class _ConvBnAct(nn.Sequential):
+class _ConvBnAct(ConvBnAct):
     """``Sequential(conv, bn[, act])`` (state_dict keys ``.0``/``.1``); at inference BN is folded
-    into the conv and the activation (and a residual ``add``, added before it) fused into it."""
+    into the conv and the activation (and a residual ``add``, added before it) fused into it
+    (:class:`rsadapt.nn.fastpath.ConvBnAct`)."""
 
     act: str | None = None
     slope: float = LEAKY_SLOPE
-
-    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
-        conv, bn = self[0], self[1]
-        if bn.training or not _onednn_inference(x):
-            out = bn(conv(x))
-            if add is not None:
-                out = out + add
-            return self[2](out) if len(self) > 2 else out
-        weight, bias = _folded(self, conv, bn, 1 if isinstance(conv, nn.ConvTranspose3d) else 0)
-        return fused_conv(x, conv, weight, bias, self.act, self.slope, add)
 
 
 def _check(padding: str) -> None:
@@ -155,9 +87,9 @@ class ResidualBlock(nn.Module):
         self.conv2 = ConvBnAct2d(channels, channels, 3, dilation=dilation, act=None, eps=eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.conv2[1].training and _onednn_inference(x):  # sum and ReLU fused into conv2
+        if not self.conv2[1].training and onednn_inference(x):  # sum and ReLU fused into conv2
             conv, bn = self.conv2[0], self.conv2[1]
-            weight, bias = _folded(self.conv2, conv, bn, 0)
+            weight, bias = folded_cached(self.conv2, conv.weight, bn, 0, memory_format=torch.channels_last)
             return fused_conv(self.conv1(x), conv, weight, bias, "relu", 0.0, add=x)
         return F.relu(self.conv2(self.conv1(x)) + x)
 
@@ -254,7 +186,7 @@ class AttentionFusion(nn.Module):
         self.fc2 = nn.Linear(hidden, channels)
 
     def forward(self, coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
-        if _onednn_inference(fine) and tuple(fine.shape[-3:]) == tuple(2 * n for n in coarse.shape[-3:]):
+        if onednn_inference(fine) and tuple(fine.shape[-3:]) == tuple(2 * n for n in coarse.shape[-3:]):
             return self._fused_doubling(coarse, fine)
         up = F.interpolate(coarse, size=fine.shape[-3:], mode="nearest")
         squeeze = (up + fine).mean(dim=(2, 3, 4))
@@ -285,7 +217,7 @@ class DisparityRegression(nn.Module):
                              persistent=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        if _onednn_inference(volume):  # one output channel: per-plane 2D taps (rsadapt.nn)
+        if onednn_inference(volume):  # one output channel: per-plane 2D taps (rsadapt.nn)
             cost = single_output_conv3d(volume.contiguous(memory_format=torch.channels_last_3d), self.conv.weight,
                                         self.conv.bias, self.conv.padding).squeeze(1)
         else:

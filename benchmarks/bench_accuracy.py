@@ -41,6 +41,7 @@ from rsadapt import zoo  # noqa: E402
 from rsadapt.classic import estimate_vertical_offset, sgbm  # noqa: E402
 from rsadapt.data.realtex import vertical_shift  # noqa: E402
 from rsadapt.metrics import MetricAccumulator  # noqa: E402
+from rsadapt.model_name import local_dir  # noqa: E402
 from rsadapt.tta import predict_with_tta  # noqa: E402
 
 LOTO_DIR = ROOT / "benchmarks" / "loto"
@@ -196,7 +197,7 @@ def main() -> None:
             how = info.get("manner", "?") + (f", teacher {info['teacher']}" if info.get("teacher") else "")
             where = str(info.get("pairs", "")).split("us3d-unlabelled/")[-1].split("?")[0] or "?"
             label = f"{final.parent.name}: {info.get('student', '?')} on real {where} pairs ({how})"
-            model = zoo.load_model(f"local-dir:{final}", pretrained=True).eval()
+            model = zoo.load_model(local_dir(final), pretrained=True).eval()
             cpu = f"{info['cpu_seconds']:.0f}" if "cpu_seconds" in info else "n/a"
             for steps in [(), ("valign",)]:
                 log(f"  {label} {'+'.join(steps) or 'plain'}")

@@ -38,6 +38,7 @@ def main(argv=None) -> int:
 
     import rsadapt
     from rsadapt.convert import convert_checkpoint
+    from rsadapt.model_name import local_dir
 
     print("arch     source                     threads   mean |Δ| px    p99 |Δ| px    max |Δ| px")
     for arch in args.archs:
@@ -52,7 +53,7 @@ def main(argv=None) -> int:
             settings = dict(SETTINGS[arch])
             out = convert_checkpoint(arch, ckpt, Path(tmp) / "converted", disp_range=settings.pop("disp_range"),
                                      normalization="none", **settings)
-            models["rsadapt convert"] = rsadapt.create_model(f"local-dir:{out}", pretrained=True).eval()
+            models["rsadapt convert"] = rsadapt.create_model(local_dir(out), pretrained=True).eval()
         for source, net in models.items():
             for threads in (1, 2):
                 torch.set_num_threads(threads)

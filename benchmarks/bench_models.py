@@ -82,10 +82,11 @@ def worker(args) -> None:
     import torch
 
     import rsadapt
+    from rsadapt.resolver import parse
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    if "." in args.worker:  # a zoo model: the adapted network with its weights, fed raw 8-bit values
+    if parse(args.worker).kind != "arch":  # a zoo model: the adapted network with its weights, fed raw 8-bit values
         model = rsadapt.create_model(args.worker, pretrained=True).eval()
         disp_range = tuple(model.disp_range)
         in_chans = model.in_chans

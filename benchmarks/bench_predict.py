@@ -76,12 +76,13 @@ def _child(args) -> None:
 
     import rsadapt
     from rsadapt.predict import predict_scene
+    from rsadapt.resolver import parse
 
     torch.set_num_threads(args.threads or max(1, int(os.environ.get("OMP_NUM_THREADS", "1"))))
     args.prefetch = int(args.prefetch)
     if args.arch == "pipeline":
         model = _pipeline_model().eval().to(args.device)
-    elif "." in args.arch or args.arch.startswith("local-dir:"):  # a zoo model with its weights
+    elif parse(args.arch).kind != "arch":  # a zoo model with its weights
         model = rsadapt.create_model(args.arch, pretrained=True).eval().to(args.device)
     else:
         net = rsadapt.create_model(args.arch, disp_range=(-16, 16), in_chans=3)

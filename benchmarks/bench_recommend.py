@@ -112,6 +112,7 @@ def weights_cv(cands, dist, epe) -> dict:
 
 def synthetic(args, enc) -> dict:
     from rsadapt import zoo
+    from rsadapt.model_name import local_dir
 
     regions, sensors = args.regions.split(","), args.sensors.split(",")
     work = Path(args.work)
@@ -130,7 +131,7 @@ def synthetic(args, enc) -> dict:
         return {}
     for i, c in enumerate(cands):
         final = train_candidate(cand_spec[c], synth_spec(*c, 2, 999999, args.size), work / f"{c[0]}+{c[1]}_{args.steps}steps_{args.train_pairs}pairs_{args.size}px", args.steps, args.crop)
-        models[c] = zoo.load_model(f"local-dir:{final}", pretrained=True).eval()
+        models[c] = zoo.load_model(local_dir(final), pretrained=True).eval()
         print(f"  trained {i + 1}/{len(cands)} {c[0]}+{c[1]} ({time.time() - t0:.0f} s wall, "
               f"{time.process_time() - c0:.0f} s CPU so far)", flush=True)
     profiles = {}
@@ -164,14 +165,14 @@ def synthetic(args, enc) -> dict:
         return rhos, gaps
 
     out = {"candidates": [f"{r}+{s}" for r, s in cands], "epe": {}, "distance": {}, "ce": {}}
-    print(f"true EPE (px, image mean) of each candidate's model (columns) on each held-out target (rows):")
+    print("true EPE (px, image mean) of each candidate's model (columns) on each held-out target (rows):")
     print(f"{'target':<20}" + "".join(f"{r[:6] + '+' + s:>14}" for r, s in cands))
     for t in cands:
         print(f"{t[0] + '+' + t[1]:<20}" + "".join(f"{epe[(t, c)]:>14.3f}" for c in cands))
         out["epe"][f"{t[0]}+{t[1]}"] = {f"{c[0]}+{c[1]}": epe[(t, c)] for c in cands}
         out["distance"][f"{t[0]}+{t[1]}"] = {f"{c[0]}+{c[1]}": dist[(t, c)] for c in cands}
         out["ce"][f"{t[0]}+{t[1]}"] = {f"{c[0]}+{c[1]}": ce[(t, c)] for c in cands}
-    print(f"\ndomain distance (the recommended order; lower = recommended first):")
+    print("\ndomain distance (the recommended order; lower = recommended first):")
     for t in cands:
         print(f"{t[0] + '+' + t[1]:<20}" + "".join(f"{dist[(t, c)]['total']:>14.3f}" for c in cands))
     summary = {}
@@ -193,7 +194,7 @@ def synthetic(args, enc) -> dict:
         r_ce, g_ce = per_target(include_self, key=lambda t, c: ce[(t, c)])
         summary.setdefault("ce_selection", {})[label] = {"spearman_mean": float(np.nanmean(r_ce)),
                                                          "top1_gap_mean": float(np.mean(g_ce))}
-        print(f"  per descriptor group (Spearman mean): "
+        print("  per descriptor group (Spearman mean): "
               + ", ".join(f"{g} {v:.2f}" for g, v in summary["groups"][label].items()))
         print(f"  CE of each candidate's model on the target instead (label-free model selection): Spearman mean "
               f"{np.nanmean(r_ce):.3f}, top-1 mean excess {100 * np.mean(g_ce):.1f} %")

@@ -28,11 +28,13 @@ from bench_predict import write_scene  # noqa: E402
 
 
 def _model_dir(spec: str, folder: Path) -> str:
-    if "." in spec or Path(spec).exists() or spec.startswith("local-dir:"):
-        return spec  # a zoo tag or a model folder: the same weights everywhere already
     import torch
 
     import rsadapt
+    from rsadapt.resolver import parse
+
+    if parse(spec).kind != "arch":
+        return spec  # a zoo tag or a model folder: the same weights everywhere already
 
     torch.manual_seed(0)
     model = rsadapt.adapt(spec, disp_range=(-16, 16), normalization="image").eval()

@@ -116,9 +116,11 @@ def main() -> None:
                               {"recipe": str(args.recipe), "excluded_tile": t})))
         run_all(jobs, args.parallel)
     if args.stage in ("adapt", "all"):
+        from rsadapt.model_name import local_dir
+
         jobs = []
         for t in tiles:
-            start = args.adapt_from or f"local-dir:{LOTO_DIR / args.tag / t / 'zero_shot'}"
+            start = args.adapt_from or local_dir(LOTO_DIR / args.tag / t / "zero_shot")
             out = args.runs / args.tag / f"{t}-adapt"
             if out.exists():
                 shutil.rmtree(out)

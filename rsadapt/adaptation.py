@@ -39,7 +39,6 @@ import torch
 
 from .errors import RsadaptError
 
-FALLBACK_MODEL = "hmsmnet_lite.synth"
 STATE_FILE = "adapt.json"  # what the run was started with: marks OUT as an adapt run (resumable)
 SOURCES_DONE = "sources.json"  # written once every source pair is: the sources are complete
 MIN_CROP = 32  # the smallest realtex crop
@@ -199,14 +198,19 @@ def write_sources(dataset, model, folder: Path, *, max_pairs: int, quiet: bool,
     return ids, shifts
 
 
-def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = None, plan: AdaptPlan | None = None,
-          quiet: bool = False, resume: bool = False, teacher: str | None = None) -> Path:
+def run_adaptation(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = None,
+                   plan: AdaptPlan | None = None, quiet: bool = False, resume: bool = False,
+                   teacher: str | None = None) -> Path:
     """Run the adaptation; returns ``OUT/final``. ``resume``: continue the unfinished run in ``out_dir``
     (started with the same dataset, model and plan). ``teacher``: a zoo model whose left-right consistent
-    predictions are the pseudo labels (:mod:`rsadapt.teacher`); the CE stop stays on the student."""
+    predictions are the pseudo labels (:mod:`rsadapt.teacher`); the CE stop stays on the student.
+
+    The student is loaded and verified once, for the target's band count (and, for its pseudo labels, bit
+    depth), before anything is written, and handed to the trainer (:func:`_rebuilt`)."""
     from . import zoo
-    from .card import ModelCard
     from .api import load_dataset
+    from .card import ModelCard
+    from .resolver import load_trained
 
     plan = plan or AdaptPlan()
     _check_plan(plan)
@@ -225,25 +229,40 @@ def adapt(dataset_spec: str, out_dir: str | Path, *, model_tag: str | None = Non
         raise RsadaptError(f"adapt: {dataset_spec} holds no pair")
     first = target[0]
     bands, bits = int(first["left"].shape[0]), int(first["meta"].get("bit_depth", 8) or 8)
+    labeller = None
     if teacher:  # checked before any write: unknown, too narrow a range, bands it cannot read
         from .teacher import load_teacher
 
         labeller = load_teacher(teacher, card, bands=bands, bit_depth=bits)
-        model = labeller.model
-    else:
-        labeller = None
-        model = zoo.load_model(tag, pretrained=True, in_chans=bands, bit_depth=bits).eval()
+    student = load_trained(tag, in_chans=bands, bit_depth=None if labeller else bits).eval()
     dmin, dmax = (float(v) for v in card.disp_range)
     max_disp = max(4.0, min(abs(dmin), abs(dmax)) - 4.0)
     created = not out.exists()
     try:
         on_final = (lambda final: _record_teacher(final, labeller.card)) if labeller is not None else None
-        return _run(out, state, target, model, tag, card, plan, max_disp, quiet=quiet, resume=resume,
-                    on_final=on_final)
+        return _run(out, state, target, student, labeller.model if labeller else student, tag, card, plan, max_disp,
+                    quiet=quiet, resume=resume, on_final=on_final)
     except BaseException:
         if not resume:
             _undo_fresh(out, created)
         raise
+
+
+def _rebuilt(student):
+    """What the trainer fine-tunes, made where it would load its own model (after seeding the run): the
+    student's network rebuilt from its card and given the weights loaded (and verified) once. Being built
+    at that point, the network draws the random numbers the trainer's own load drew, so a network with
+    dropout trains bit-identically; it normalises as its card says (a bit-depth stretch the pseudo labels
+    needed is not trained with)."""
+    from .adapter.model import build_from_card
+
+    def build():
+        model = build_from_card(student.card)
+        model.network.load_state_dict(student.network.state_dict(), strict=True)
+        model.zoo_dir = student.zoo_dir
+        return model
+
+    return build
 
 
 def _record_teacher(final: Path, teacher_card) -> None:
@@ -298,8 +317,9 @@ def _sources(out: Path, target, model, plan: AdaptPlan, check_size, *, quiet: bo
     return ids, shifts
 
 
-def _run(out: Path, state: dict, target, model, tag: str, card, plan: AdaptPlan, max_disp: float, *, quiet: bool,
-         resume: bool, on_final=None) -> Path:
+def _run(out: Path, state: dict, target, student, labeller, tag: str, card, plan: AdaptPlan, max_disp: float, *,
+         quiet: bool, resume: bool, on_final=None) -> Path:
+    from .model_name import local_dir
     from .train import run_training
     from .train.checkpoint import list_checkpoints
     from .utils import atomic_write_text
@@ -313,7 +333,7 @@ def _run(out: Path, state: dict, target, model, tag: str, card, plan: AdaptPlan,
         check_pair_size(ident, int(height), int(width), crop=plan.crop, max_disp=max_disp, tag=tag,
                         disp_range=card.disp_range)
 
-    ids, shifts = _sources(out, target, model, plan, check_size, quiet=quiet, resume=resume)
+    ids, shifts = _sources(out, target, labeller, plan, check_size, quiet=quiet, resume=resume)
     # CE on the real pairs as re-aligned (the ones the model is adapted to; the pseudo labels are ignored)
     val_spec = f"us3d:{(out / 'sources').resolve()}?gt=0&crop={plan.val_crop}"
     _say(f"adapt: {tag}, {len(ids)} target pair(s); training (the CE of step 0 is the start model's)", quiet)
@@ -332,7 +352,8 @@ def _run(out: Path, state: dict, target, model, tag: str, card, plan: AdaptPlan,
         "log": {"quiet": True},
     }
     run_dir = out / "run"
-    result = run_training(config, run_dir, resume=resume and bool(list_checkpoints(run_dir)), quiet=True)
+    result = run_training(config, run_dir, resume=resume and bool(list_checkpoints(run_dir)), quiet=True,
+                          model=_rebuilt(student))
     final = out / "final"
     if result.final_dir and Path(result.final_dir).exists():
         if final.exists():  # an earlier try stopped between moving it and writing the report
@@ -357,7 +378,7 @@ def _run(out: Path, state: dict, target, model, tag: str, card, plan: AdaptPlan,
              f"- CE (left-right consistency on the real target pairs, px): before **{ce_before:.3f}**, "
              f"after **{ce_after:.3f}**", "", "| step | CE |", "|---:|---:|"]
     lines += [f"| {s} | {c:.3f} |" for s, c in report["ce_curve"]]
-    lines += ["", f"Load the adapted model as `local-dir:{final}`; training curves: `{run_dir / 'curves.png'}`."]
+    lines += ["", f"Load the adapted model as `{local_dir(final)}`; training curves: `{run_dir / 'curves.png'}`."]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     atomic_write_text(out / "report.json", json.dumps(report, indent=1))  # last: the run is finished
     _say(f"adapt: CE {ce_before:.3f} -> {ce_after:.3f} in {seconds / 60:.1f} min; model {final}", quiet)

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 from .build import arch_entry, build_network
-from .checks import check_disp_range, check_tensor_inputs  # noqa: F401 - their old public home
 from .errors import RsadaptError
+from .model_name import split_model_name_tag
 from .plugins import get_host
 from .registry import ArchEntry
 
@@ -23,7 +23,7 @@ def list_models(pattern: str = "*", *, pretrained: bool = False) -> list[str]:
 def is_model(name: str) -> bool:
     if name in get_host().models:
         return True
-    arch, _, tag = name.partition(".")
+    arch, tag = split_model_name_tag(name)
     if tag and arch in get_host().models:
         from . import zoo
 
@@ -50,7 +50,8 @@ def _warn_random_weights(name: str) -> None:
 
 
 def create_model(name: str, *, disp_range=None, in_chans: int | None = None, pretrained: bool = False, **kwargs):
-    """Build a network by architecture name, zoo tag (``arch.tag``) or ``local-dir:DIR``.
+    """Build a network by architecture name, zoo tag (``arch.tag``) or model folder (``local-dir:DIR``; names
+    are read by :func:`rsadapt.resolver.parse`).
 
     For a bare architecture the network is returned as is (inputs already normalised; see
     ``rsadapt.adapt``). For a zoo tag / local dir the adapted model described by the card is rebuilt
@@ -60,12 +61,12 @@ def create_model(name: str, *, disp_range=None, in_chans: int | None = None, pre
     if not isinstance(name, str):
         raise RsadaptError(f"create_model: name must be an architecture, zoo tag or local-dir:DIR string, "
                            f"got {type(name).__name__} {name!r:.60}")
-    if name.startswith("local-dir:") or "." in name or "/" in name:
-        from . import zoo
+    from . import resolver
 
+    if resolver.parse(name).kind != "arch":
         if not pretrained:
             _warn_random_weights(name)
-        return zoo.load_model(name, pretrained=pretrained, disp_range=disp_range, in_chans=in_chans, **kwargs)
+        return resolver.load_trained(name, pretrained=pretrained, disp_range=disp_range, in_chans=in_chans, **kwargs)
     if pretrained:
         model_entry(name)  # an unknown name says so first
         raise RsadaptError(f"model {name!r} is an architecture without weights; use a zoo tag such as "

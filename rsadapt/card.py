@@ -9,9 +9,11 @@ from typing import Any
 
 from .errors import RsadaptError
 from .jsonfile import parse_json, read_json
+from .losses import MANNERS as LOSS_MANNERS
 
 DISPARITY_CONVENTION = "left pixel x is at x - d in the right image; right-view d_r: right pixel x at x + d_r in the left"
-MANNERS = ("supervised", "unsupervised", "unsupervised_attention", "pretrain", "converted", "untrained", "teacher")
+# how a card's weights were made: a training manner (a loss of rsadapt.losses), or another origin
+MANNERS = LOSS_MANNERS + ("pretrain", "converted", "untrained", "teacher")
 
 
 @dataclass

@@ -16,13 +16,9 @@ from typing import Any
 
 from .card import Training
 from .errors import RsadaptError
-from .nn.weights import (WRAPPER_KEYS, input_conv_keys, input_convs, load_weights, read_checkpoint,  # noqa: F401
-                         refit_input_convs, unwrap_state_dict)
+from .nn.weights import load_weights, read_checkpoint
 from .nn.keras import is_keras_file, keras_state_dict, read_keras_weights
 from .zoo import save_pretrained
-
-
-first_conv_keys = input_conv_keys  # the name tests and older callers use
 
 
 def load_converted(network, state: dict, where: str) -> str | None:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import RsadaptError
+from .model_name import local_dir
 
 DEFAULT_MODEL = "pasmnet_lite.synth"
 # Pretraining used WorldView-3 / SuperView-like sensors (GSD 0.31–0.5 m) with consistent radiometry.
@@ -56,11 +57,16 @@ def _say(message: str, quiet: bool) -> None:
 def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False, model: str = DEFAULT_MODEL, seed: int = 0,
              quiet: bool = False) -> Path:
     from . import zoo
-    from .evaluate import evaluate, save_panel
+    from .evaluate import evaluate
     from .train import run_training
 
     plan = QUICK if quick else FULL
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise RsadaptError(f"{out}: exists and is not a folder; choose another --out")
+    blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise RsadaptError(f"{out}: cannot be created, {blocker} is a file; choose another --out")
     if out.exists() and any(out.iterdir()) and not (out / "report.md").exists():
         raise RsadaptError(f"{out}: exists and is not a previous demo output; choose another --out")
     t0 = time.perf_counter()
@@ -90,7 +96,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False, model: st
         "log": {"quiet": quiet},
     }
     result = run_training(config, out / "run", quiet=quiet)
-    adapted = zoo.load_model(f"local-dir:{result.final_dir}", pretrained=True)
+    adapted = zoo.load_model(local_dir(result.final_dir), pretrained=True)
 
     _say("[4/4] evaluating the lowest-CE model", quiet)
     after = evaluate(adapted, [test_spec], save_pred=out / "after", progress=not quiet, name=f"{model} (adapted)")

@@ -5,7 +5,7 @@ Search path for a tag: the built-in zoo (the ``zoo/`` folder of a source checkou
 data ``rsadapt/_zoo`` of an installed wheel, read with :mod:`importlib.resources`), then each folder of
 ``RSADAPT_ZOO_PATH`` (``os.pathsep``-separated), then the user zoo (:func:`user_zoo_dir`, where
 ``rsadapt zoo publish`` writes by default); ``local-dir:DIR`` (or any path) names a directory
-directly. The weights' sha256 and size are checked against the card *before* anything is loaded;
+directly (names are parsed by :mod:`rsadapt.model_name`). The weights' sha256 and size are checked against the card *before* anything is loaded;
 loading is strict; the card's adapter settings are applied, so what comes back is a ``SatelliteModel``.
 """
 from __future__ import annotations
@@ -20,13 +20,13 @@ import torch
 from .card import ModelCard, Training, Weights
 from .checks import check_disp_range
 from .errors import RsadaptError
+from .model_name import parse_model_name, split_model_name_tag
 from .nn.weights import check_finite, check_state_dict, input_convs, read_safetensors, refit_input_convs
 from .utils import sha256_file
 
 CARD_FILE = "card.json"
 WEIGHTS_FILE = "model.safetensors"
 ZOO_PATH_ENV = "RSADAPT_ZOO_PATH"
-LOCAL_PREFIX = "local-dir:"
 _STORAGE_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
@@ -126,8 +126,9 @@ def list_tags() -> list[str]:
 def resolve(name: str | Path) -> Path:
     """The directory of a zoo tag, a ``local-dir:DIR`` or a directory path."""
     text = str(name)
-    if text.startswith(LOCAL_PREFIX):
-        path = Path(text[len(LOCAL_PREFIX):]).expanduser()
+    parsed = parse_model_name(text)
+    if parsed.explicit:
+        path = parsed.path
         if not (path / CARD_FILE).is_file():
             raise RsadaptError(f"{path}: no {CARD_FILE} in this directory (from {text!r})")
         return path
@@ -137,7 +138,7 @@ def resolve(name: str | Path) -> Path:
     path = Path(text).expanduser()
     if path.is_dir() and (path / CARD_FILE).is_file():
         return path
-    if "/" in text or os.sep in text:
+    if parsed.kind == "dir" or (text and path.exists()):  # a path, but not to a model
         raise RsadaptError(f"{path}: not a model directory (needs {CARD_FILE} and {WEIGHTS_FILE})")
     from .zoo_sources import known_sources
 
@@ -145,7 +146,7 @@ def resolve(name: str | Path) -> Path:
     if known is not None:
         raise RsadaptError(f"zoo model {text!r} is not imported: get {known.file} from {known.repository}/"
                            f"{known.path}, then run `{known.import_command()}`")
-    arch = text.partition(".")[0]
+    arch = split_model_name_tag(text)[0]
     close = [t for t in tags if t.startswith(arch + ".")]
     hint = f"; available for {arch}: {', '.join(close)}" if close else f"; known tags: {', '.join(tags) or 'none'}"
     raise RsadaptError(f"unknown zoo tag {text!r}{hint} (searched {', '.join(str(p) for p in search_path())})")

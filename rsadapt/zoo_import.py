@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 from .errors import RsadaptError
+from .model_name import split_model_name_tag
 from .zoo_publish import install
 from .zoo_sources import KnownSource, known_source
 
@@ -64,7 +65,7 @@ def import_model(tag: str, src: str | Path, zoo_dir: str | Path | None = None, *
     try:
         out = staging / "model"
         convert_checkpoint(source.arch, src, out, disp_range=tuple(source.disp_range), stats=stats,
-                           normalization=mode, in_chans=source.in_chans, tag=source.tag.partition(".")[2],
+                           normalization=mode, in_chans=source.in_chans, tag=split_model_name_tag(source.tag)[1],
                            bit_depth=source.bit_depth, **source.arch_kwargs)
         from .card import ModelCard
 

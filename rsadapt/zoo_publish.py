@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .errors import RsadaptError
+from .model_name import local_dir, parse_model_name
 
 # a tag is one path component: letters, digits, '_', '-', '+' (the model is then ARCH.TAG)
 TAG_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_+-]{0,63}$")
@@ -63,16 +64,16 @@ def publish(source: str | Path, zoo_dir: str | Path, *, tag: str, datasets: Sequ
     is written and measured in a staging folder beside the target and moved into place complete."""
     from . import zoo
     from .api import load_dataset
-    from .card import MANNERS, ModelCard
-    from .evaluate import evaluate
+    from .card import MANNERS
     from .utils import OutputError, ensure_folder, os_reason
 
     check_tag(tag)
     if manner is not None and manner not in MANNERS:
         raise RsadaptError(f"zoo publish: --manner {manner!r} not one of {', '.join(MANNERS)}")
-    source = Path(str(source).removeprefix("local-dir:"))
+    parsed = parse_model_name(source)
+    source = parsed.path if parsed.explicit else Path(source)
     card = zoo.verify_dir(source)
-    model = zoo.load_model(f"local-dir:{source}", pretrained=True)
+    model = zoo.load_model(local_dir(source), pretrained=True)
     for spec in datasets:  # a bad spec fails here, before any write
         load_dataset(spec)
     training = card.training
@@ -110,7 +111,7 @@ def _publish_into(staged: Path, target: Path, model, card, *, tag, training, dty
     zoo.save_pretrained(model, staged, tag=tag, training=training, metrics={}, dtype=dtype,
                         description=description if description is not None else card.description,
                         source=card.source or "trained by rsadapt")
-    stored = zoo.load_model(f"local-dir:{staged}", pretrained=True).eval()
+    stored = zoo.load_model(local_dir(staged), pretrained=True).eval()
     metrics: dict[str, Any] = {"train_history": _history_summary(card.metrics)}
     if datasets:
         result = evaluate(stored, list(datasets), max_samples=max_samples, progress=progress)

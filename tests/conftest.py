@@ -10,6 +10,13 @@ CONES = SHARED / "data" / "middlebury-cones"
 REFERENCE = SHARED / "reference"
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# tests/cars run in .venv-cars (`make test-cars` sets RSADAPT_REQUIRE_CARS=1): there a CARS that does not import
+# is an error, not the skip every tests/cars module takes elsewhere (tests/cars/README.md).
+if os.environ.get("RSADAPT_REQUIRE_CARS") == "1":
+    try:
+        import cars.core  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - a broken .venv-cars
+        raise pytest.UsageError(f"RSADAPT_REQUIRE_CARS=1 but CARS does not import: {exc}") from exc
 # The user zoo (~/.local/share/rsadapt/zoo) is on the zoo search path: keep the tester's own out of the tests.
 os.environ["XDG_DATA_HOME"] = str(Path(__import__("tempfile").mkdtemp(prefix="rsadapt-test-data-")))
 

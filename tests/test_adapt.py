@@ -38,11 +38,16 @@ def start_model(tmp_path_factory):
     return folder
 
 
-def test_adapt_writes_a_loadable_model_and_a_true_report(target, start_model, tmp_path):
+def test_adapt_writes_a_loadable_model_and_a_true_report(target, start_model, tmp_path, monkeypatch):
     out = tmp_path / "adapted"
+    verified = []
+    real_verify = zoo.verify_dir
+    monkeypatch.setattr(zoo, "verify_dir", lambda d: verified.append(Path(d)) or real_verify(d))
     code = main(["adapt", "--dataset", f"us3d:{target}", "--model", f"local-dir:{start_model}", "--out", str(out),
                  "--steps", "4", "--eval-every", "2", "--crop", "64", "--val-crop", "96", "--quiet"])
     assert code == 0
+    assert verified.count(start_model) == 1  # loaded and checked once, then handed to the trainer
+    monkeypatch.undo()
     report = json.loads((out / "report.json").read_text())
     assert report["pairs"] and len(report["pairs"]) == 2
     assert [s for s, _ in report["ce_curve"]] == [0, 2, 4][:len(report["ce_curve"])]

@@ -69,6 +69,7 @@ def _build(w: Path) -> None:
     (w / "scenes" / "left").mkdir(parents=True)
     (w / "scenes" / "right").mkdir()
     (w / "pairs.txt").write_text("L.tif R.tif\nL.tif\n")
+    (w / "pairs_ok.txt").write_text("L.tif R.tif\n")
     (w / "dup.txt").write_text("L.tif R.tif\nsub/L.tif R.tif\n")
     (w / "sub").mkdir()
     shutil.copy(w / "L.tif", w / "sub" / "L.tif")
@@ -94,6 +95,8 @@ def _build(w: Path) -> None:
     (w / "m_badjson" / "card.json").write_text((ZOO_MODEL / "card.json").read_text()[:50])
     (w / "m_nocard" / "card.json").unlink()
     (w / "m_arch" / "card.json").write_text(json.dumps({**card, "arch": "no_such_arch"}))
+    shutil.copytree(ZOO_MODEL, w / "m_narrow")  # a teacher whose range cannot cover a (-64, 64) student
+    (w / "m_narrow" / "card.json").write_text(json.dumps({**card, "disp_range": [-16, 16]}))
     # configs
     base = {"model": {"arch": "hmsmnet_tiny"}, "data": {"train": "synth:rural:2:0?size=32"}, "epochs": 1}
     (w / "c_ok.json").write_text(json.dumps(base))
@@ -284,6 +287,38 @@ CASES = [
     # -- plugins -----------------------------------------------------------------------------------
     ("plugins-strict-failure", ["models"], "exiter", {"RSADAPT_STRICT_PLUGINS": "1", "__site__": "exit"}),
     ("plugins-strict-duplicate", ["models"], "hmsmnet_lite", {"RSADAPT_STRICT_PLUGINS": "1", "__site__": "dup"}),
+    # -- adapt, recommend, study, stats, inspect, datasets, eval, models (issue 24: every verb) ---------
+    ("adapt-unknown-teacher", ["adapt", "--dataset", "list:{w}/pairs_ok.txt", "--model", "hmsmnet_lite.synth",
+                               "--teacher", "nosuch.tag", "--out", "{w}/ad", "--quiet"], "nosuch.tag", {}),
+    ("adapt-teacher-narrow-range", ["adapt", "--dataset", "list:{w}/pairs_ok.txt", "--model", "hmsmnet_lite.synth",
+                                    "--teacher", "local-dir:{w}/m_narrow", "--out", "{w}/ad", "--quiet"],
+     "does not cover the student", {}),
+    ("adapt-missing-dataset", ["adapt", "--dataset", "us3d:{w}/nowhere", "--out", "{w}/ad", "--quiet"], "nowhere", {}),
+    ("adapt-out-is-file", ["adapt", "--dataset", "list:{w}/pairs_ok.txt", "--out", "{w}/afile", "--quiet"], "afile", {}),
+    ("adapt-real-above-one", ["adapt", "--dataset", "list:{w}/pairs_ok.txt", "--real", "1.5", "--out", "{w}/ad",
+                              "--quiet"], "--real", {}),
+    ("adapt-resume-nothing", ["adapt", "--dataset", "list:{w}/pairs_ok.txt", "--resume", "--out", "{w}/adir", "--quiet"],
+     "holds no adapt run to resume", {}),
+    ("recommend-unknown-zoo-tag", ["recommend", "--target", "list:{w}/pairs_ok.txt", "--zoo", "nosuch.tag", "--quiet"],
+     "nosuch.tag", {}),
+    ("recommend-missing-target", ["recommend", "--target", "us3d:{w}/nowhere", "--zoo", "--quiet"], "nowhere", {}),
+    ("recommend-zero-pairs", ["recommend", "--target", "list:{w}/pairs_ok.txt", "--zoo", "--max-pairs", "0", "--quiet"],
+     "max-pairs", {}),
+    ("recommend-bad-weight-group", ["recommend", "--target", "list:{w}/pairs_ok.txt", "--candidates",
+                                    "synth:rural:1:0?size=32", "--weights", "colour=1", "--quiet"], "colour", {}),
+    ("study-missing-config", ["study", "--config", "{w}/nope.json", "--out", "{w}/study_out"], "nope.json", {}),
+    ("stats-missing-folder", ["stats", "us3d:{w}/nowhere"], "nowhere", {}),
+    ("inspect-missing-folder", ["inspect", "us3d:{w}/nowhere"], "nowhere", {}),
+    ("eval-missing-dataset", ["eval", "--model", "hmsmnet_lite.synth", "--dataset", "us3d:{w}/nowhere", "--quiet"],
+     "nowhere", {}),
+    ("eval-unknown-model", ["eval", "--model", "nosuch.tag", "--dataset", "list:{w}/pairs_ok.txt", "--quiet"],
+     "nosuch.tag", {}),
+    ("demo-unknown-model", ["demo", "--model", "nosuch.tag", "--out", "{w}/demo_out", "--quick", "--quiet"],
+     "nosuch.tag", {}),
+    ("demo-out-is-file", ["demo", "--out", "{w}/afile", "--quick", "--quiet"], "afile", {}),
+    ("predict-teacherless-range-too-wide", P[:3] + ["--left", "{w}/L.tif", "--right", "{w}/R.tif", "--out", "{w}/o.tif",
+                                                   "--model", "hmsmnet_tiny", "--disp-range", "-500", "500",
+                                                   "--normalization", "image", "--quiet"], "-500", {}),
 ]
 
 PLUGIN_SOURCES = {

@@ -227,7 +227,6 @@ def _fail_nth(calls: list, n: int, real):
 @pytest.mark.parametrize("where", ["buffers", "first output", "second output", "fsync"])
 def test_enospc_during_predict_keeps_the_old_outputs_and_leaves_no_temp_file(work, scene_dir, monkeypatch, capsys,
                                                                              where):
-    from rsadapt.predict import scene
 
     before = _files(scene_dir)
     assert set(before) == {"S1_L.tif", "S1_R.tif", "D.tif", "DR.tif", "V.tif"}

@@ -145,13 +145,13 @@ def test_only_the_first_conv_is_refitted(tmp_path, capsys, key, shape, message):
 
 
 def test_declared_first_conv_is_the_refit_target():
-    from rsadapt.convert import first_conv_keys
+    from rsadapt.nn.weights import input_conv_keys
 
-    assert first_conv_keys(rsadapt.create_model("cfnet_tiny", disp_range=(0, 64))) == (
+    assert input_conv_keys(rsadapt.create_model("cfnet_tiny", disp_range=(0, 64))) == (
         "feature_extraction.firstconv.0.0.weight",)
-    assert first_conv_keys(rsadapt.create_model("pasmnet_tiny", disp_range=(0, 64))) == ("hourglass.E0.body.0.0.weight",)
+    assert input_conv_keys(rsadapt.create_model("pasmnet_tiny", disp_range=(0, 64))) == ("hourglass.E0.body.0.0.weight",)
     _register_testconv()  # undeclared: the first ≥ 3-dim weight in the network's order
-    assert first_conv_keys(rsadapt.create_model("testconv", disp_range=(0, 8), in_chans=3)) == ("stem.weight",)
+    assert input_conv_keys(rsadapt.create_model("testconv", disp_range=(0, 8), in_chans=3)) == ("stem.weight",)
 
 
 def test_pickle_needing_code_is_refused(tmp_path):

@@ -1,7 +1,6 @@
 """Transforms keep geometry and nodata true."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 

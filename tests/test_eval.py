@@ -77,7 +77,7 @@ def test_eval_cli_json_schema_and_numbers_recomputed_from_saved_tiffs(tmp_path, 
     assert f"{entry['epe']:.3f}" in md and "image mean" in md
 
 
-def test_evaluate_api_on_dataset_objects_per_image_and_mean(local_arch):
+def test_evaluate_api_on_dataset_objects_per_image_and_mean(local_arch):  # noqa: F811 - the fixture imported from test_predict
     model = local_model()
     data = PairList(3, 64)
     result = evaluate(model, [data], max_samples=2)
@@ -96,7 +96,7 @@ def test_evaluate_api_on_dataset_objects_per_image_and_mean(local_arch):
     assert entry["image_mean"]["epe"] == pytest.approx(float(epes.mean()), rel=1e-6)
 
 
-def test_large_images_are_tiled_like_the_whole_image(local_arch):
+def test_large_images_are_tiled_like_the_whole_image(local_arch):  # noqa: F811 - the fixture imported from test_predict
     model = local_model()
     s = PairList(1, 192)[0]
     whole = Evaluator(model).predict(s["left"], s["right"])
@@ -121,7 +121,7 @@ def test_panel_colour_scales_are_symmetric_about_zero():
     assert (rgb[0, 3] == 128).all()
 
 
-def test_bad_inputs_are_one_line_errors(tmp_path, capsys, local_arch):
+def test_bad_inputs_are_one_line_errors(tmp_path, capsys, local_arch):  # noqa: F811 - the fixture imported from test_predict
     rc = main(["eval", "--model", str(tmp_path / "missing-model"), "--dataset", "us3d:/nowhere"])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and err.startswith("rsadapt: error:")
@@ -129,7 +129,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys, local_arch):
                "--dataset", "nosuchkind:abc"])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "nosuchkind" in err
-    from rsadapt.evaluate import resolve_model
+    from rsadapt.resolver import resolve_model
 
     with pytest.raises(RsadaptError, match="model directory not found: .*missing-model"):
         resolve_model(str(tmp_path / "missing-model"))

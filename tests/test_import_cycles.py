@@ -1,4 +1,9 @@
-"""No import cycle in ``rsadapt/`` or ``plugins/``: data flows one way (docs/internals.md).
+"""No import cycle in ``rsadapt/`` or ``plugins/``, and no module importing upward: data flows one way
+(docs/internals.md).
+
+The layers (:data:`LAYERS`, bottom first) order the packages: a module may import its own layer and the
+ones below, never one above (``predict`` → ``evaluate``, ``predict`` → ``train``, ``data`` → ``api`` were
+such imports). Every module must sit in a layer, so a new one is placed deliberately.
 
 The graph is static (read from the source with ``ast``, nothing imported): every ``import`` statement
 counts, also those inside functions, since a lazy import only hides a cycle from the interpreter, not
@@ -148,6 +153,44 @@ def shortest_cycle(graph: dict[str, set[str]], component: list[str]) -> list[str
     return component
 
 
+# Bottom first; a module is in the layer of its longest matching entry: a dotted entry holds its submodules
+# (``rsadapt.predict`` holds ``rsadapt.predict.arrays``), ``rsadapt`` is the package's ``__init__`` only,
+# and an entry ending in ``_`` is a name prefix.
+LAYERS: list[tuple[str, tuple[str, ...]]] = [
+    ("foundations", ("rsadapt.errors", "rsadapt.types", "rsadapt.jsonfile", "rsadapt.utils", "rsadapt.checks",
+                     "rsadapt.registry", "rsadapt.hookspecs", "rsadapt.metrics", "rsadapt.classic",
+                     "rsadapt.zoo_sources", "rsadapt.model_name", "rsadapt.parallel")),
+    ("toolkit", ("rsadapt.plugins", "rsadapt.nn", "rsadapt.io", "rsadapt.losses")),
+    ("data and networks", ("rsadapt.card", "rsadapt.data", "rsadapt.build", "rsadapt.adapter", "rsadapt.tta")),
+    ("zoo", ("rsadapt.zoo",)),
+    ("model resolver", ("rsadapt.resolver",)),
+    ("public entry points", ("rsadapt.api",)),
+    ("inference", ("rsadapt.predict", "rsadapt.teacher", "rsadapt.convert", "rsadapt.export")),
+    ("evaluation and training", ("rsadapt.evaluate", "rsadapt.train")),
+    ("workflows", ("rsadapt.recommend", "rsadapt.study", "rsadapt.adaptation", "rsadapt.zoo_publish",
+                   "rsadapt.zoo_import", "rsadapt.demo")),
+    ("command line and package", ("rsadapt.cli", "rsadapt.__main__", "rsadapt")),
+    ("plugins", ("rsadapt_",)),  # plugins/rsadapt_*: they import rsadapt, never the reverse
+]
+
+
+def layer_of(name: str, layers=LAYERS) -> int | None:
+    best, where = -1, None
+    for i, (_, prefixes) in enumerate(layers):
+        for p in prefixes:
+            if name == p or ("." in p and name.startswith(p + ".")) or (p.endswith("_") and name.startswith(p)):
+                if len(p) > best:
+                    best, where = len(p), i
+    return where
+
+
+def upward_imports(graph: dict[str, set[str]], layers=LAYERS) -> list[tuple[str, str]]:
+    """Every edge from a module to a module of a higher layer."""
+    return sorted((a, b) for a, targets in graph.items() for b in targets
+                  if layer_of(a, layers) is not None and layer_of(b, layers) is not None
+                  and layer_of(b, layers) > layer_of(a, layers))
+
+
 def test_cycle_finder_sees_a_lazy_import_cycle():
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(graph) == [["a", "b", "c"]]
@@ -167,3 +210,29 @@ def test_no_import_cycles():
     found = cycles(graph)
     loops = [" → ".join(shortest_cycle(graph, c)) for c in found]
     assert not found, "import cycles: " + " | ".join(loops)
+
+
+def test_layer_checker_sees_an_upward_import():
+    layers = [("low", ("p.data",)), ("mid", ("p.api",)), ("high", ("p", "q_"))]
+    graph = {"p.data.inspect": {"p.api"}, "p.api": {"p.data"}, "p": {"p.api"}, "q_x": {"p"}}
+    assert [layer_of(n, layers) for n in ("p.data.inspect", "p.api.x", "p", "q_x", "p.other")] == [0, 1, 2, 2, None]
+    assert upward_imports(graph, layers) == [("p.data.inspect", "p.api")]
+
+
+def test_the_layers_rank_the_issue_edges_upward():
+    """The three imports the layering was written against would fail it."""
+    for importer, imported in (("rsadapt.predict.arrays", "rsadapt.evaluate.core"),
+                               ("rsadapt.predict.distributed", "rsadapt.train.distributed"),
+                               ("rsadapt.data.inspect", "rsadapt.api")):
+        assert layer_of(imported) > layer_of(importer), (importer, imported)
+
+
+def test_every_module_has_a_layer():
+    unplaced = sorted(n for n in module_files() if layer_of(n) is None)
+    assert not unplaced, f"modules in no layer (add them to LAYERS in {Path(__file__).name}): {', '.join(unplaced)}"
+
+
+def test_no_module_imports_upward():
+    found = [f"{a} → {b} ({LAYERS[layer_of(a)][0]} imports {LAYERS[layer_of(b)][0]})"
+             for a, b in upward_imports(import_graph())]
+    assert not found, "upward imports: " + " | ".join(found)

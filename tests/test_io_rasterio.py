@@ -10,7 +10,7 @@ import pytest
 import tifffile
 
 rasterio = pytest.importorskip("rasterio")
-import rasterio.shutil  # noqa: E402
+import rasterio.shutil  # noqa: E402, F811 - the submodule of the module importorskip returned
 from affine import Affine  # noqa: E402
 from rasterio.rpc import RPC  # noqa: E402
 
@@ -69,7 +69,8 @@ def _gdal_geotiff(path, img, *, nodata, tiled=True, compress="deflate", rpc=True
     return path
 
 
-def _check_output_geo(path, *, rpc=_rpc(), transform=TRANSFORM, crs_epsg=32617, metadata=METADATA, nodata=-999.0):
+def _check_output_geo(path, *, rpc=None, transform=TRANSFORM, crs_epsg=32617, metadata=METADATA, nodata=-999.0):
+    rpc = _rpc() if rpc is None else rpc
     with rasterio.open(path) as ds:
         assert ds.crs.to_epsg() == crs_epsg and ds.transform.almost_equals(transform, precision=1e-9)
         assert ds.rpcs is not None and _same_rpc(ds.rpcs, rpc)

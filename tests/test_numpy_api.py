@@ -64,8 +64,8 @@ def test_large_pairs_are_tiled(model):
     from rsadapt.predict import TiledPredictor
 
     assert tiled.shape == whole.shape and np.isfinite(tiled).all()
-    ref, _ = TiledPredictor(model, tile=64, overlap=32, progress=False).predict_arrays(
-        left.astype(np.float32), right.astype(np.float32))
+    ref = TiledPredictor(model, tile=64, overlap=32, progress=False).predict_views(
+        left.astype(np.float32), right.astype(np.float32))["left"]
     np.testing.assert_allclose(tiled, ref, atol=1e-3)
 
 

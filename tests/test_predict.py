@@ -116,7 +116,7 @@ def _whole(model, left, right, view="left"):
 def test_tile_starts_cover_overlap_and_align(size, tile, overlap, align):
     windows = tile_starts(size, tile, overlap, align)
     assert windows[0][0] == 0 and windows[-1][1] == size
-    for (a0, a1), (b0, b1) in zip(windows, windows[1:]):
+    for (a0, a1), (b0, _) in zip(windows, windows[1:]):
         assert b0 % align == 0 and a1 - b0 >= overlap and b0 > a0
     covered = np.zeros(size, bool)
     for a, b in windows:
@@ -181,12 +181,12 @@ def test_tiling_seams_would_show_without_scene_normalisation(local_arch, monkeyp
     model = local_model()
     whole = _whole(model, left, right)
     tiler = TiledPredictor(model, tile=128, overlap=64, progress=False)
-    tiled, _ = tiler.predict_arrays(left, right.astype(np.float32))
+    tiled = tiler.predict_views(left, right.astype(np.float32))["left"]
     assert np.abs(tiled - whole).max() < 0.05
     import rsadapt.predict.tiling as predict_module
 
     monkeypatch.setattr(predict_module, "_uses_image_normalization", lambda model: False)  # per-tile z-scores
-    per_tile, _ = tiler.predict_arrays(left, right.astype(np.float32))
+    per_tile = tiler.predict_views(left, right.astype(np.float32))["left"]
     assert np.abs(per_tile - whole).max() > 0.05
 
 
@@ -200,7 +200,7 @@ def test_constant_model_blends_to_the_constant(local_arch):
             return rsadapt.StereoOutput(disparity=torch.full_like(left[:, :1], -2.5))
 
     left, right = _textured_pair(300, 333)
-    d, _ = TiledPredictor(Constant(), tile=96, overlap=32, progress=False).predict_arrays(left, right)
+    d = TiledPredictor(Constant(), tile=96, overlap=32, progress=False).predict_views(left, right)["left"]
     np.testing.assert_allclose(d, -2.5, atol=1e-5)
 
 
@@ -249,3 +249,70 @@ def test_size_mismatch_and_missing_model_are_one_line_errors(tmp_path, local_arc
                "--tile", "64", "--overlap", "64"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("rsadapt: error:") and "overlap" in err
+
+
+# -- the outputs table ----------------------------------------------------------------------------------
+def _occluded(rows):
+    """1 where the left-right check finds the pixel occluded, else 0; 255 where the left image holds no data."""
+    from rsadapt.predict.confidence import NODATA, OCCLUDED
+
+    validity = rows.left_right()[0]
+    return np.where(validity & NODATA, 255, (validity & OCCLUDED) > 0).astype(np.uint8)
+
+
+@pytest.fixture
+def occluded_output():
+    from rsadapt.predict.outputs import LR_VIEWS, Output, register_output, unregister_output
+
+    register_output(Output("occluded", _occluded, "also write the occlusion mask (uint8: 1 occluded, 255 nodata)",
+                           dtype=np.uint8, nodata=255, views=LR_VIEWS, metavar="O.tif"))
+    yield
+    unregister_output("occluded")
+
+
+def test_a_new_output_is_one_table_row_and_one_function(tmp_path, local_arch, occluded_output, capsys):
+    """The output registered above: the CLI takes --occluded (a path for one scene, a flag with --out-dir)
+    and one scene, a batch and one scene in bands of tile rows write it, with the same bits."""
+    import json
+
+    from rsadapt.predict.confidence import NODATA, OCCLUDED
+
+    left, right = _textured_pair(100, 64, shift=4)  # two tile rows, so two bands
+    left[:10, :12] = 0
+    (tmp_path / "s").mkdir()
+    write_tiff(tmp_path / "s" / "A_L.tif", left, georef=GEOREF)
+    write_tiff(tmp_path / "s" / "A_R.tif", right, georef=GEOREF)
+    (tmp_path / "list.txt").write_text("s/A_L.tif s/A_R.tif\n")
+    model = ["predict", "--model", local_arch, "--disp-range", "-8", "8", "--normalization", "image", "--tile", "64",
+             "--overlap", "32"]
+    scene = ["--left", str(tmp_path / "s" / "A_L.tif"), "--right", str(tmp_path / "s" / "A_R.tif")]
+    capsys.readouterr()
+    assert main([*model, *scene, "--out", str(tmp_path / "d.tif"), "--validity", str(tmp_path / "v.tif"),
+                 "--occluded", str(tmp_path / "o.tif")]) == 0
+    assert json.loads(capsys.readouterr().out)["occluded"] == str(tmp_path / "o.tif")
+    validity = tifffile.imread(tmp_path / "v.tif")
+    with tifffile.TiffFile(tmp_path / "o.tif") as tif:
+        occluded = tif.pages[0].asarray()
+        assert tif.pages[0].tags[42113].value == "255"
+    assert read_georef(tmp_path / "o.tif")["ModelTiepoint"] == GEOREF["ModelTiepoint"]
+    np.testing.assert_array_equal(occluded, np.where(validity & NODATA, 255, (validity & OCCLUDED) > 0))
+    assert {0, 1, 255} <= set(np.unique(occluded).tolist())
+    assert main([*model, "--batch", str(tmp_path / "list.txt"), "--out-dir", str(tmp_path / "batch"), "--occluded",
+                 "--quiet"]) == 0
+    assert main([*model, *scene, "--out-dir", str(tmp_path / "bands"), "--occluded", "--quiet"]) == 0
+    for folder in ("batch", "bands"):
+        assert (tmp_path / folder / "A_L_occluded.tif").read_bytes() == (tmp_path / "o.tif").read_bytes(), folder
+    capsys.readouterr()
+    assert main([*model, *scene, "--out-dir", str(tmp_path / "bands"), "--occluded", "x.tif"]) == 2
+    assert capsys.readouterr().err == ("rsadapt: error: with --out-dir, --occluded takes no path (it writes "
+                                       "DIR/<stem>_occluded.tif), got x.tif\n")
+
+
+def test_a_left_view_without_data_is_written_as_nodata(tmp_path, local_arch):
+    """No tile holds data, so none is predicted: every output is nodata (this used to be a KeyError)."""
+    _, right = _textured_pair(40, 48)
+    write_tiff(tmp_path / "L.tif", np.zeros_like(right))
+    write_tiff(tmp_path / "R.tif", right)
+    predict_scene(local_model(), tmp_path / "L.tif", tmp_path / "R.tif", tmp_path / "D.tif",
+                  validity_out=tmp_path / "V.tif", progress=False)
+    assert (tifffile.imread(tmp_path / "D.tif") == -999.0).all() and (tifffile.imread(tmp_path / "V.tif") == 1).all()

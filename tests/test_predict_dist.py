@@ -15,7 +15,7 @@ import torch
 
 import rsadapt
 from rsadapt.io import write_tiff
-from rsadapt.predict.distributed import scene_bands, touching_rows
+from rsadapt.predict.bands import scene_bands, touching_rows
 from rsadapt.predict.geometry import tile_starts
 from rsadapt.predict.ledger import Ledger
 
@@ -171,11 +171,11 @@ def _one_scene_bands(work, name):
 def test_failed_bands_are_redone_and_only_they(work, monkeypatch):
     """In one process: a band that fails is recorded; the rerun predicts the failed bands only and the
     merged output is still bit-identical to the single-process tiler."""
-    from rsadapt.predict import distributed, predict_scene
-    from rsadapt.train.distributed import DistContext
+    from rsadapt.parallel import DistContext
+    from rsadapt.predict import bands, predict_scene
 
     model, job, out, settings, config = _one_scene_bands(work, "resume_bands")
-    real = distributed._finish_band
+    real = bands._finish_band
     calls = []
 
     def failing(i, *args, **kwargs):
@@ -184,15 +184,36 @@ def test_failed_bands_are_redone_and_only_they(work, monkeypatch):
             raise OSError(28, "No space left on device")
         return real(i, *args, **kwargs)
 
-    monkeypatch.setattr(distributed, "_finish_band", failing)
-    first = distributed.run_scene_bands(model, job, out, settings, DistContext(), config)
+    monkeypatch.setattr(bands, "_finish_band", failing)
+    first = bands.run_scene_bands(model, job, out, settings, DistContext(), config)
     assert first["failed"] > 0 and not job.outputs.disp.exists()
     n_bands = first["bands"]
     assert calls == [0, 1, 2, 3]
-    second = distributed.run_scene_bands(model, job, out, settings, DistContext(), config)
+    second = bands.run_scene_bands(model, job, out, settings, DistContext(), config)
     assert second["failed"] == 0 and second["skipped_bands"] == 3 and calls[4:] == list(range(3, n_bands))
     predict_scene(model, job.left, job.right, work / "resume_ref.tif", tile=64, overlap=32, progress=False)
     assert job.outputs.disp.read_bytes() == (work / "resume_ref.tif").read_bytes()
+
+
+# ``python -m rsadapt`` that is killed (no clean-up, exit status 137) once its second scene has created its
+# prediction buffers
+DIES_IN_ITS_SECOND_SCENE = """
+import os, sys
+from rsadapt.cli.main import main
+from rsadapt.predict import scene
+
+class Dies(scene.MemmapAccumulator):
+    made = 0
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        Dies.made += 1
+        if Dies.made == 2:
+            os._exit(137)
+
+scene.MemmapAccumulator = Dies
+sys.exit(main(sys.argv[1:]))
+"""
 
 
 @gloo
@@ -201,11 +222,10 @@ def test_a_killed_run_resumes_without_redoing_finished_scenes(work, single_batch
     many = work / "scenes" / "many.txt"
     lines = [f"S{i}_L.tif S{i}_R.tif" for i in range(4)]
     many.write_text("\n".join(lines) + "\n")
-    cmd = [sys.executable, "-m", "rsadapt", "predict", "--model", str(work / "model"), "--batch", str(many),
-           "--out-dir", str(out), *TILING]
-    # the run dies inside its second scene (a half-written temp file left behind), as a SIGKILL would
-    proc = subprocess.run(cmd, cwd=ROOT, env=_env(RSADAPT_TEST_CRASH_AFTER_SCENES="1"), capture_output=True,
-                          text=True, timeout=180)
+    cmd = [sys.executable, "-c", DIES_IN_ITS_SECOND_SCENE, "predict", "--model", str(work / "model"), "--batch",
+           str(many), "--out-dir", str(out), *TILING]
+    # the run dies inside its second scene (its prediction buffers left behind), as a SIGKILL would
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=180)
     assert proc.returncode == 137, proc.stderr[-3000:]
     assert [p for p in out.iterdir() if p.name.startswith(".rsadapt-")]
     done_first = {r["item"] for r in _rows(out) if r.get("status") == "done"}
@@ -259,20 +279,20 @@ def test_ledger_survives_a_torn_line_and_its_tail_reads_only_what_was_appended(t
 def test_a_failed_merge_is_counted_as_the_merge_not_as_a_band(work, monkeypatch):
     """Every band predicted, then the merge fails (disk full): the summary says so and still counts every
     band predicted; the rerun redoes the merge only."""
-    from rsadapt.predict import distributed
-    from rsadapt.train.distributed import DistContext
+    from rsadapt.parallel import DistContext
+    from rsadapt.predict import bands
 
     model, job, out, settings, config = _one_scene_bands(work, "merge_fails")
-    real = distributed._merge
+    real = bands._merge
 
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(distributed, "_merge", full_disk)
-    first = distributed.run_scene_bands(model, job, out, settings, DistContext(), config)
+    monkeypatch.setattr(bands, "_merge", full_disk)
+    first = bands.run_scene_bands(model, job, out, settings, DistContext(), config)
     assert first["merge_failed"] and first["failed"] == 1 and first["predicted_bands"] == first["bands"] > 1
     assert "No space left" in first["failures"]["big_L#merge"] and not job.outputs.disp.exists()
-    monkeypatch.setattr(distributed, "_merge", real)
-    second = distributed.run_scene_bands(model, job, out, settings, DistContext(), config)
+    monkeypatch.setattr(bands, "_merge", real)
+    second = bands.run_scene_bands(model, job, out, settings, DistContext(), config)
     assert second["failed"] == 0 and not second["merge_failed"] and second["skipped_bands"] == first["bands"]
     assert job.outputs.disp.exists()

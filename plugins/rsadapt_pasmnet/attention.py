@@ -22,8 +22,6 @@ The reference outputs of ``../shared/reference`` skip the whole clean-up (closin
 """
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 

@@ -47,7 +47,7 @@ def run(args) -> int:
 
     import torch
 
-    from ..adaptation import AdaptPlan, adapt
+    from ..adaptation import AdaptPlan, run_adaptation
     from ..errors import RsadaptError
 
     for name in ("steps", "eval_every", "max_pairs", "crop", "val_crop"):
@@ -66,7 +66,7 @@ def run(args) -> int:
     plan = AdaptPlan(max_steps=args.steps, eval_every=args.eval_every, patience=args.patience, lr=args.lr,
                      max_pairs=args.max_pairs, seed=args.seed, crop=args.crop, val_crop=args.val_crop,
                      real=args.real)
-    final = adapt(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet, resume=args.resume,
-                  teacher=args.teacher)
+    final = run_adaptation(args.dataset, args.out, model_tag=args.model, plan=plan, quiet=args.quiet,
+                           resume=args.resume, teacher=args.teacher)
     print(final)
     return 0

@@ -21,11 +21,12 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..convert import convert_checkpoint
     from ..errors import RsadaptError
+    from ..model_name import local_dir
 
     if args.normalization == "dataset" and not args.stats:
         raise RsadaptError("convert: --normalization dataset needs --stats stats.json")
     out = convert_checkpoint(args.arch, args.src, args.out, disp_range=tuple(args.disp_range), stats=args.stats,
                              normalization=args.normalization, in_chans=args.in_chans, tag=args.tag,
                              bit_depth=args.bit_depth)
-    print(f"wrote {out}/model.safetensors and {out}/card.json (load with create_model('local-dir:{out}', pretrained=True))")
+    print(f"wrote {out}/model.safetensors and {out}/card.json (load with create_model({local_dir(out)!r}, pretrained=True))")
     return 0

@@ -4,7 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .model_args import add_model_arguments, check_tile_arguments
+from ..predict.geometry import check_tile_arguments
+from .common import add_model_arguments
 
 
 def register(sub) -> None:
@@ -28,13 +29,13 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..evaluate import evaluate, json_ready, markdown_report, open_datasets, resolve_model
     from ..errors import RsadaptError
+    from ..evaluate import evaluate, json_ready, markdown_report, open_datasets
+    from ..resolver import check_device, resolve_model
     from ..metrics import format_metrics
 
     if args.max_samples is not None and args.max_samples < 1:
         raise RsadaptError(f"--max-samples must be >= 1, got {args.max_samples}")
-    from ..evaluate.model_arg import check_device
     from ..utils import OutputSet, check_output, ensure_folder
     check_tile_arguments(args.tile, args.overlap)
     check_device(args.device)

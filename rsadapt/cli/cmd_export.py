@@ -32,7 +32,7 @@ def run(args) -> int:
     import os
 
     from ..errors import RsadaptError
-    from ..evaluate import resolve_model
+    from ..resolver import resolve_model
     from ..utils import check_output, make_temp_beside, output_error
 
     h, w = args.size

@@ -2,7 +2,9 @@
 
 Under ``torchrun --nproc_per_node N -m rsadapt predict ... --out-dir DIR`` the work is shared by the ranks
 (scenes of a ``--batch``, bands of tile rows of one ``--left/--right`` scene) and recorded in a ledger in
-DIR, so a rerun redoes only what is not done (:mod:`rsadapt.predict.distributed`).
+DIR, so a rerun redoes only what is not done (:mod:`rsadapt.predict.distributed`). The output flags
+(``--out``, ``--right-out``/``--right-view``, ``--confidence``, ``--validity``...) come from the outputs table
+:data:`rsadapt.predict.outputs.OUTPUTS`.
 """
 from __future__ import annotations
 
@@ -11,11 +13,13 @@ import os
 import sys
 from pathlib import Path
 
-from .model_args import add_model_arguments, check_tile_arguments
+from ..predict.geometry import check_tile_arguments
+from .common import add_model_arguments
 
 
 def register(sub) -> None:
     from ..predict import DEFAULT_TILE
+    from ..predict.outputs import OUTPUTS
 
     p = sub.add_parser("predict", help="predict disparity maps of whole scenes (tiled, bounded memory; "
                        "torchrun shares batches and large scenes between processes)")
@@ -26,21 +30,18 @@ def register(sub) -> None:
                            "(-W <= DMIN, DMAX <= W: a disparity beyond ±W maps every pixel off the other view)")
     p.add_argument("--left", help="left image")
     p.add_argument("--right", help="right image")
-    p.add_argument("--out", help="output float32 GeoTIFF (nodata -999)")
-    p.add_argument("--right-out", metavar="DR.tif", help="also write the right-view disparity")
-    p.add_argument("--confidence", metavar="C.tif", nargs="?", const="",
-                   help="also write the confidence map (float32 in [0, 1], from the left-right check and the "
-                        "network's own confidence); with --out-dir / --batch a flag: DIR/<stem>_confidence.tif")
-    p.add_argument("--validity", metavar="V.tif", nargs="?", const="",
-                   help="also write the validity bitmask (uint8: 1 nodata, 2 out of range, 4 left-right "
-                        "inconsistent, 8 occluded; 0 = valid); with --out-dir / --batch a flag")
+    for o in OUTPUTS.values():  # a path; with --out-dir a flag without one, unless the output has a flag of its own
+        optional_path = {} if _path_only(o) else {"nargs": "?", "const": ""}
+        p.add_argument(o.flag, metavar=o.metavar, help=o.help, **optional_path)
     p.add_argument("--lr-threshold", type=float, default=1.0, metavar="PX",
                    help="left-right check tolerance in px (default 1)")
     p.add_argument("--batch", metavar="SPEC", help="folder with left/ right/, a list file of 'LEFT RIGHT' lines, "
                    "or a spec of a file-backed dataset (us3d:, folder:, list:, ...)")
     p.add_argument("--out-dir", metavar="DIR", help="output folder of --batch, or of one scene (DIR/<stem>_disp.tif); "
                    "holds the ledger that makes a rerun resume")
-    p.add_argument("--right-view", action="store_true", help="with --out-dir: also write <stem>_disp_right.tif")
+    for o in OUTPUTS.values():
+        if o.dir_flag:
+            p.add_argument(o.dir_flag, action="store_true", help=o.dir_help)
     p.add_argument("--tile", type=int, default=DEFAULT_TILE, help=f"tile size in px (default {DEFAULT_TILE})")
     p.add_argument("--overlap", type=_overlap, default="auto",
                    help="tile overlap in px or 'auto' (default: auto, which measures on the model how far the tile "
@@ -56,6 +57,19 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _path_only(output) -> bool:
+    """``--out`` and the outputs with an ``--out-dir`` flag of their own (``--right-out``) take a path only."""
+    from ..predict.outputs import PRIMARY
+
+    return output.name == PRIMARY or bool(output.dir_flag)
+
+
+def _optional_outputs():
+    from ..predict.outputs import OUTPUTS, PRIMARY
+
+    return [o for o in OUTPUTS.values() if o.name != PRIMARY]
+
+
 def _overlap(text: str):
     if text == "auto":
         return text
@@ -67,13 +81,17 @@ def _overlap(text: str):
 
 def _check_arguments(args) -> None:
     from ..errors import RsadaptError
+    from ..predict.outputs import OUTPUTS
 
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    optional = _optional_outputs()
     if args.batch:
         if not args.out_dir:
             raise RsadaptError("--batch needs --out-dir DIR")
-        if args.left or args.right or args.out or args.right_out:
-            raise RsadaptError("--batch replaces --left/--right/--out/--right-out (use --right-view); give one or the other")
+        paths = [o for o in OUTPUTS.values() if _path_only(o)]
+        if args.left or args.right or any(getattr(args, o.dest) for o in paths):
+            raise RsadaptError(f"--batch replaces --left/--right/{'/'.join(o.flag for o in paths)} (use "
+                               f"{', '.join(o.dir_flag for o in paths if o.dir_flag)}); give one or the other")
     elif not (args.left and args.right and (args.out or args.out_dir)):
         raise RsadaptError("predict needs --left L --right R --out D.tif (or --out-dir DIR, or --batch SPEC --out-dir DIR)")
     elif args.out and args.out_dir:
@@ -82,18 +100,20 @@ def _check_arguments(args) -> None:
         raise RsadaptError(f"under torchrun (WORLD_SIZE={world}) one scene is written with --out-dir DIR (its ledger "
                            f"and bands live there) instead of --out {args.out}")
     if args.out_dir:
-        if args.right_out:
-            raise RsadaptError("with --out-dir, use --right-view instead of --right-out")
-        for flag, value in (("--confidence", args.confidence), ("--validity", args.validity)):
+        for o in optional:
+            value = getattr(args, o.dest)
+            if value and o.dir_flag:
+                raise RsadaptError(f"with --out-dir, use {o.dir_flag} instead of {o.flag}")
             if value:
-                raise RsadaptError(f"with --out-dir, {flag} takes no path (it writes DIR/<stem>_{flag[2:]}.tif), "
+                raise RsadaptError(f"with --out-dir, {o.flag} takes no path (it writes DIR/<stem>{o.suffix}), "
                                    f"got {value}")
     else:
-        for flag, value in (("--confidence", args.confidence), ("--validity", args.validity)):
-            if value == "":
-                raise RsadaptError(f"{flag} needs an output path with --out (e.g. {flag} X.tif)")
-        if args.right_view:
-            raise RsadaptError("--right-view goes with --out-dir; with --out use --right-out DR.tif")
+        for o in optional:
+            if not o.dir_flag and getattr(args, o.dest) == "":
+                raise RsadaptError(f"{o.flag} needs an output path with --out (e.g. {o.flag} X.tif)")
+        for o in optional:
+            if o.dir_flag and getattr(args, o.dir_dest):
+                raise RsadaptError(f"{o.dir_flag} goes with --out-dir; with --out use {o.flag} {o.metavar}")
     from ..tta import parse_steps
 
     args.tta = parse_steps(args.tta)  # a bad step fails before any work
@@ -136,14 +156,14 @@ def _scene_checks(args, model, sizes) -> None:
 
 
 def run(args) -> int:
-    from ..evaluate import resolve_model
-    from ..evaluate.model_arg import check_device
     from ..io import image_info
     from ..io._common import existing_file
     from ..predict import predict_scene
     from ..predict.geometry import resolve_overlap
     from ..predict.lease import FolderLease, output_folders
-    from ..predict.scene import SceneOutputs, check_scene_disk, check_scene_outputs
+    from ..predict.outputs import SceneOutputs, check_scene_outputs
+    from ..predict.scene import check_scene_disk
+    from ..resolver import check_device, resolve_model
 
     _check_arguments(args)
     check_device(args.device)
@@ -157,8 +177,8 @@ def run(args) -> int:
         existing_file(args.left)
         existing_file(args.right)
         if args.out:
-            outputs = SceneOutputs(*(Path(p) if p else None for p in (args.out, args.right_out, args.confidence,
-                                                                     args.validity)))
+            outputs = SceneOutputs(Path(args.out), **{o.name: Path(getattr(args, o.dest)) for o in _optional_outputs()
+                                                      if getattr(args, o.dest)})
             with FolderLease(output_folders(p for _, p in outputs.items())):  # its probe files are live
                 check_scene_outputs(args.left, args.right, outputs)
     in_chans = args.in_chans
@@ -172,9 +192,8 @@ def run(args) -> int:
                               in_chans=in_chans, device=args.device)
         _scene_checks(args, model, sizes)
         overlap = resolve_overlap(model, args.tile, args.overlap, [s[1:] for s in sizes])
-        result = predict_scene(model, args.left, args.right, args.out, right_out=args.right_out,
-                               confidence_out=args.confidence or None, validity_out=args.validity or None,
-                               tile=args.tile, overlap=overlap, ramp=args.blend, device=args.device,
+        result = predict_scene(model, args.left, args.right, args.out, **outputs.keywords(), tile=args.tile,
+                               overlap=overlap, ramp=args.blend, device=args.device,
                                progress=False if args.quiet else None, nodata=args.nodata,
                                lr_threshold=args.lr_threshold, tta=args.tta)
         if not args.quiet:
@@ -184,18 +203,22 @@ def run(args) -> int:
 
 
 def _products(args) -> dict[str, bool]:
-    return {"right_view": bool(args.right_view), "confidence": args.confidence is not None,
-            "validity": args.validity is not None}
+    """The outputs asked for with --out-dir / --batch, by selector (``right_view``, ``confidence``, ...)."""
+    return {o.selector: bool(getattr(args, o.dir_dest)) if o.dir_flag else getattr(args, o.dest) is not None
+            for o in _optional_outputs()}
 
 
 def _run_shared(args, jobs, in_chans, sizes) -> int:
     """--batch or one scene with --out-dir: the ledger engine, over the torchrun ranks when there are some."""
-    from ..evaluate import resolve_model
+    from ..parallel import process_group
+    from ..predict.bands import run_scene_bands
     from ..predict.batch import SceneJob, scene_outputs
+    from ..predict.dealing import run_batch
+    from ..predict.distributed import RunSettings
     from ..predict.geometry import resolve_overlap
-    from ..predict.distributed import RunSettings, process_group, run_batch, run_scene_bands
     from ..predict.ledger import config_key
-    from ..predict.scene import check_scene_outputs
+    from ..predict.outputs import check_scene_outputs
+    from ..resolver import resolve_model
 
     ctx, device = process_group(args.device)
     try:

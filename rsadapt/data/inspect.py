@@ -43,9 +43,9 @@ def summarise(rows: list[dict]) -> list[dict]:
 def inspect_dataset(spec: str, limit: int | None = None) -> dict[str, Any]:
     """The report for the first ``limit`` samples (all by default) of the dataset ``spec``; samples that
     hold no data at all are listed under ``warnings`` (training and evaluation skip them)."""
-    from ..api import load_dataset
+    from .spec import open_spec
 
-    ds = load_dataset(spec)
+    ds = open_spec(spec)
     n = len(ds) if limit is None else min(limit, len(ds))
     rows = []
     with warnings.catch_warnings(record=True) as caught:
@@ -53,7 +53,7 @@ def inspect_dataset(spec: str, limit: int | None = None) -> dict[str, Any]:
         for i in range(n):
             rows.append(describe_sample(ds.load_raw(i)))
             if rows[-1]["valid_fraction"] == 0:
-                warnings.warn(f"sample {rows[-1]['id']} is entirely nodata; training/evaluation skip it")
+                warnings.warn(f"sample {rows[-1]['id']} is entirely nodata; training/evaluation skip it", stacklevel=2)
     return {"spec": spec, "kind": ds.kind, "samples": len(ds), "inspected": n,
             "has_disparity": ds.has_disparity, "nodata": ds.nodata, "per_sample": rows,
             "per_domain": summarise(rows), "warnings": [str(w.message) for w in caught]}

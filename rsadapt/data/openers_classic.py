@@ -1,7 +1,6 @@
 """Openers of the classic (frame-camera) benchmarks: Middlebury, SceneFlow, KITTI."""
 from __future__ import annotations
 
-from pathlib import Path
 
 from ..errors import RsadaptError
 from .base import PairRecord, StereoDataset

@@ -11,8 +11,6 @@ from urllib.parse import unquote
 
 from ..errors import RsadaptError
 
-COMMON_OPTIONS = ("limit", "gt", "crop")
-
 
 @dataclass
 class ParsedSpec:

@@ -186,14 +186,15 @@ def model_name(model) -> str:
 def evaluate(model, datasets, *, save_pred=None, max_samples: int | None = None, device=None,
              max_whole_pixels: int = DEFAULT_MAX_WHOLE_PIXELS, tile: int | None = None, overlap: int | None = None,
              progress: bool | None = None, name: str | None = None, tta=()) -> dict[str, Any]:
-    """Evaluate ``model`` (an adapted model, or anything :func:`resolve_model` reads) on each dataset.
+    """Evaluate ``model`` (an adapted model, or anything :func:`rsadapt.resolver.resolve_model` reads) on each
+    dataset.
 
     Returns ``{"model", "card", "datasets": {NAME: {epe, d1, d1_abs3, bad0.5, bad1, bad2, bad3, rmse,
     n_images, n_pixels, image_mean, per_image, seconds_per_image}}}`` — the pixel-weighted metrics at the
     top, ``image_mean`` the mean of the per-image values (each also with ``pred_valid_frac``), per-image
     rows with ``id``, ``seconds`` and the sample's city / sensor; fractions in [0, 1].
     """
-    from .model_arg import resolve_model
+    from ..resolver import resolve_model
 
     model = resolve_model(model, device=device)
     opened = open_datasets(datasets)

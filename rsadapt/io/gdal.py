@@ -75,13 +75,13 @@ def open_dataset(path, what: str = "raster"):
     with _quiet() as rasterio:
         try:
             ds = rasterio.open(p)
-        except Exception as exc:  # RasterioIOError, CPLE_* ...
+        except Exception as exc:  # noqa: BLE001 - RasterioIOError, CPLE_* ...: the file is not readable
             raise RsadaptError(f"cannot read {what} {p}: {_one_line(exc)}") from None
         try:
             yield ds
         except RsadaptError:
             raise
-        except Exception as exc:  # decoding errors (corrupt block, truncated codestream...)
+        except Exception as exc:  # noqa: BLE001 - decoding errors (corrupt block, truncated codestream...)
             raise RsadaptError(f"cannot read {what} {p}: {_one_line(exc)}") from None
         finally:
             ds.close()
@@ -102,7 +102,7 @@ def open_dataset_or_none(path, what: str = "raster"):
             yield ds
         except RsadaptError:
             raise
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any GDAL failure while reading names the file
             raise RsadaptError(f"cannot read {what} {p}: {_one_line(exc)}") from None
         finally:
             ds.close()
@@ -329,7 +329,7 @@ class GeoTiffWriter:
                 self._ds = rasterio.open(self._tmp, "w", driver="GTiff", width=self.width, height=self.height,
                                          count=self.bands, dtype=dtype.name, nodata=nodata, **options)
                 _apply_geo(self._ds, geo)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - any GDAL failure while creating names the file
                 self._cleanup()
                 raise OutputError(f"cannot write {self.path}: {_one_line(exc)}") from None
 
@@ -346,7 +346,7 @@ class GeoTiffWriter:
                                f"fit a {self.height}x{self.width}x{self.bands} image")
         try:
             self._ds.write(np.moveaxis(b.astype(self.dtype, copy=False), 2, 0), window=Window(x0, y0, w, h))
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any GDAL failure while writing names the file
             raise OutputError(f"cannot write {self.path}: {_one_line(exc)}") from None
 
     def commit(self) -> Path:
@@ -364,7 +364,7 @@ class GeoTiffWriter:
         except RsadaptError:
             self._cleanup()
             raise
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any GDAL failure while finishing names the file
             self._cleanup()
             raise OutputError(f"cannot write {self.path}: {_one_line(exc)}") from None
         self._env.__exit__(None, None, None)

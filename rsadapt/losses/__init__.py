@@ -13,6 +13,7 @@ from .consistency import consistency_error, dataset_consistency_error, image_dat
 from .warping import occlusion_mask, warp_left_to_right, warp_right_to_left
 
 MANNERS = ("supervised", "unsupervised", "unsupervised_attention")
+LABEL_FREE_MANNERS = ("unsupervised", "unsupervised_attention")  # the manners that read no ground truth
 
 
 def _factory(manner: str):
@@ -44,5 +45,5 @@ def loss_defaults(manner: str) -> dict:
     return dict(module.DEFAULTS)
 
 
-__all__ = ["MANNERS", "LossResult", "build_loss", "loss_defaults", "consistency_error", "dataset_consistency_error",
+__all__ = ["MANNERS", "LABEL_FREE_MANNERS", "LossResult", "build_loss", "loss_defaults", "consistency_error", "dataset_consistency_error",
            "image_data_mask", "occlusion_mask", "warp_left_to_right", "warp_right_to_left"]

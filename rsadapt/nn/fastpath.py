@@ -22,7 +22,6 @@ runs, at inference, as one fused primitive on channels-last maps.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .tf_ops import Conv2dSame, Conv3dSame, ConvTranspose3dSame, _transpose_same, pad_same
@@ -176,9 +175,3 @@ class ConvBnAct(nn.Sequential):
             fmt = torch.channels_last_3d if conv.weight.dim() == 5 else torch.channels_last
         weight, bias = folded_cached(self, conv.weight, bn, out_dim, memory_format=fmt)
         return fused_conv(x, conv, weight, bias, act, slope, add)
-
-
-def portable_conv(x: torch.Tensor, weight, bias, stride, padding, dilation=1, groups=1) -> torch.Tensor:
-    """``F.conv2d`` / ``F.conv3d`` by the weight's rank (the policy's fallback)."""
-    op = F.conv3d if weight.dim() == 5 else F.conv2d
-    return op(x, weight, bias, stride, padding, dilation, groups)

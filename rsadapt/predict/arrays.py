@@ -63,29 +63,9 @@ def _image(array: Any, what: str) -> tuple[np.ndarray, float | None]:
 
 
 def _model(model: Any, device):
-    from torch import nn
+    from ..resolver import resolve_model
 
-    from ..adapter.model import SatelliteModel
-
-    if isinstance(model, (str, Path)):
-        name = str(model)
-        from ..plugins import get_host
-
-        if name in get_host().models:
-            raise RsadaptError(f"rsadapt.predict: {name!r} is an architecture without weights; name a zoo tag "
-                               f"such as '{name}.<tag>' (see `rsadapt zoo list`), a model folder, or pass "
-                               f"rsadapt.adapt({name!r}, ...)")
-        from ..evaluate.model_arg import resolve_model
-
-        return resolve_model(name, device=device)
-    if isinstance(model, SatelliteModel):
-        return model
-    if isinstance(model, nn.Module):
-        raise RsadaptError(f"rsadapt.predict: {type(model).__name__} is a bare network (normalised inputs, its "
-                           f"own range); wrap it with rsadapt.adapt(network, disp_range=..., normalization=...) "
-                           f"or pass a zoo tag")
-    raise RsadaptError(f"rsadapt.predict: model must be a zoo tag, a model folder or an adapted model, got "
-                       f"{type(model).__name__} {model!r:.60}")
+    return resolve_model(model, device=device, api="rsadapt.predict")
 
 
 def _steps(tta) -> tuple[str, ...]:
@@ -186,7 +166,7 @@ def predict(model, left, right, *, tta=None, tile: int | None = None, overlap: i
 
     Pixels where the left image holds no data are NaN.
     """
-    from ..evaluate.model_arg import check_device
+    from ..resolver import check_device
 
     steps = _steps(tta)
     if nodata is not None:

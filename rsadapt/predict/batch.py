@@ -9,7 +9,7 @@ from typing import Any
 
 from ..errors import RsadaptError
 from ..utils import OutputError
-from .scene import SceneOutputs
+from .outputs import OUTPUTS, PRIMARY, SceneOutputs, dir_outputs
 
 
 def _pairs_from_folder(folder: Path) -> list[tuple[Path, Path]]:
@@ -79,14 +79,11 @@ class SceneJob:
     outputs: SceneOutputs
 
 
-def scene_outputs(out_dir: Path, stem: str, *, right_view: bool = False, confidence: bool = False,
-                  validity: bool = False) -> SceneOutputs:
-    """``OUT_DIR/<stem>_disp.tif`` (and ``_disp_right``, ``_confidence``, ``_validity``)."""
-    out_dir = Path(out_dir)
-    return SceneOutputs(out_dir / f"{stem}_disp.tif",
-                        out_dir / f"{stem}_disp_right.tif" if right_view else None,
-                        out_dir / f"{stem}_confidence.tif" if confidence else None,
-                        out_dir / f"{stem}_validity.tif" if validity else None)
+def scene_outputs(out_dir: Path, stem: str, **selected: bool) -> SceneOutputs:
+    """``OUT_DIR/<stem>_disp.tif`` and the other outputs switched on, by their
+    :attr:`rsadapt.predict.outputs.Output.selector` (``right_view=True``: ``_disp_right``, ``confidence=True``,
+    ``validity=True``)."""
+    return dir_outputs(out_dir, stem, selected)
 
 
 def plan_batch(spec: str, out_dir, **products: bool) -> list[SceneJob]:
@@ -98,7 +95,7 @@ def plan_batch(spec: str, out_dir, **products: bool) -> list[SceneJob]:
     for left, right in pairs:
         if left.stem in by_stem:
             raise RsadaptError(f"batch spec {spec!r}: {by_stem[left.stem]} and {left} share the file stem "
-                               f"{left.stem!r}, so both would be written to {out_dir / (left.stem + '_disp.tif')}; "
+                               f"{left.stem!r}, so both would be written to {out_dir / (left.stem + OUTPUTS[PRIMARY].suffix)}; "
                                f"rename one of them")
         by_stem[left.stem] = left
         jobs.append(SceneJob(left.stem, left, right, scene_outputs(out_dir, left.stem, **products)))

@@ -1,5 +1,5 @@
 """Scene files in, GeoTIFFs out: the disparity of a whole scene (and its right view, confidence and
-validity mask), tiled with bounded memory.
+validity mask: the outputs of :mod:`rsadapt.predict.outputs`), tiled with bounded memory.
 
 Memory is bounded by one row of tiles, independent of the scene height: windows are read through
 :func:`rsadapt.io.open_raster`, predictions are accumulated into float32 ``numpy.memmap`` files in hidden
@@ -9,192 +9,23 @@ written as nodata (−999).
 """
 from __future__ import annotations
 
-import errno
 import os
 import sys
-import tempfile
 import time
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
 from ..errors import RsadaptError
-from ..utils import OutputError, OutputSet, check_output, make_temp_beside, os_reason, output_error
-from .confidence import lr_products
+from ..utils import OutputError, OutputSet, make_temp_beside, output_error
+from .accumulate import MemmapAccumulator
 from .geometry import DEFAULT_TILE, PREDICT_OVERLAP, resolve_overlap, row_bands
 from .lease import FolderLease, output_folders
-from .tiling import OUTPUT_NODATA, TiledPredictor, count_nonfinite, data_mask, read_rows
+from .outputs import Output, SceneOutputs, check_scene_outputs, finish_rows, outputs_of_keywords, row_spec
+from .tiling import OUTPUT_NODATA, TiledPredictor, count_nonfinite, read_rows
 
 WRITE_TILE = 256
-# what each output is, in the order they are written: (dtype, nodata tag)
-PRODUCTS = {"disp": (np.float32, OUTPUT_NODATA), "disp_right": (np.float32, OUTPUT_NODATA),
-            "confidence": (np.float32, OUTPUT_NODATA), "validity": (np.uint8, None)}
-
-
-@dataclass
-class SceneOutputs:
-    """The files one scene writes: ``disp`` always, the others when set."""
-
-    disp: Path
-    disp_right: Path | None = None
-    confidence: Path | None = None
-    validity: Path | None = None
-
-    def items(self) -> list[tuple[str, Path]]:
-        return [(name, path) for name, path in (("disp", self.disp), ("disp_right", self.disp_right),
-                                                ("confidence", self.confidence), ("validity", self.validity))
-                if path is not None]
-
-    @property
-    def needs_right(self) -> bool:
-        """The right view is predicted for its own output and for the left-right check."""
-        return any(p is not None for p in (self.disp_right, self.confidence, self.validity))
-
-    @property
-    def needs_lr(self) -> bool:
-        return self.confidence is not None or self.validity is not None
-
-
-_FLAGS = {"disp": "--out", "disp_right": "--right-out", "confidence": "--confidence", "validity": "--validity"}
-
-
-def check_scene_outputs(left, right, outputs: SceneOutputs) -> None:
-    """Refuse, before any work, an output that is an input, a folder, unwritable, or the same as another."""
-    inputs = [Path(left), Path(right)]
-    seen: dict[str, str] = {}
-    for name, path in outputs.items():
-        key = os.path.abspath(path)
-        if key in seen:
-            raise OutputError(f"{_FLAGS[name]} {path} is the same file as {seen[key]}")
-        seen[key] = _FLAGS[name]
-        check_output(path, inputs=inputs, what=_FLAGS[name])
-        inputs.append(Path(path))
-
-
-def _allocate(fd: int, size: int) -> None:
-    """Reserve ``size`` zero bytes on disk: a memory map of a sparse file dies of SIGBUS (no message) when
-    the disk fills up mid-run; reserved blocks fail here instead, with ENOSPC, before any work."""
-    if size == 0:
-        return
-    try:
-        os.posix_fallocate(fd, 0, size)
-    except OSError as exc:
-        if exc.errno not in (getattr(errno, "EOPNOTSUPP", 95), errno.EINVAL):  # not supported here
-            raise
-        os.ftruncate(fd, size)
-    except AttributeError:  # no posix_fallocate on this platform
-        os.ftruncate(fd, size)
-
-
-class MemmapAccumulator:
-    """Weighted sums of each view and the shared weight sum, on disk; tiles must arrive row by row."""
-
-    def __init__(self, folder: Path, height: int, width: int, views: tuple[str, ...]) -> None:
-        self.height, self.width = height, width
-        self.paths: dict[str, str] = {}
-        self.received: set[str] = set()
-        self._band: tuple[int, int] | None = None
-        self._maps: dict[str, np.memmap] = {}
-        try:
-            for name in (*views, "weights"):
-                fd, path = tempfile.mkstemp(prefix=f".rsadapt-{name}-", suffix=".f32", dir=folder)
-                self.paths[name] = path
-                try:
-                    _allocate(fd, height * width * 4)
-                finally:
-                    os.close(fd)
-        except OSError as exc:
-            self.remove()
-            raise OutputError(f"cannot create the {height}x{width} prediction buffers in {folder}: "
-                              f"{os_reason(exc)}") from None
-
-    def band(self, name: str, y0: int, y1: int, mode: str = "r+") -> np.memmap:
-        return np.memmap(self.paths[name], dtype=np.float32, mode=mode, offset=y0 * self.width * 4,
-                         shape=(y1 - y0, self.width))
-
-    def _map_rows(self, y0: int, y1: int) -> None:
-        if self._band == (y0, y1):
-            return
-        self._release()
-        self._maps = {name: self.band(name, y0, y1) for name in self.paths}
-        self._band = (y0, y1)
-
-    def _release(self) -> None:
-        for m in self._maps.values():
-            m.flush()
-        self._maps = {}  # unmapping drops the pages from this process's resident set
-        self._band = None
-
-    def __call__(self, view: str, y0: int, y1: int, x0: int, x1: int, weighted: np.ndarray, weights: np.ndarray):
-        if view not in self.paths:
-            return
-        self._map_rows(y0, y1)
-        self._maps[view][:, x0:x1] += weighted
-        self.received.add(view)
-        if view == "left":
-            self._maps["weights"][:, x0:x1] += weights
-
-    def sums(self, y0: int, y1: int) -> dict[str, np.ndarray]:
-        """In-memory copies of rows ``[y0, y1)`` of every buffer that received tiles (and the weights)."""
-        return {name: np.array(self.band(name, y0, y1, "r")) for name in self.paths
-                if name == "weights" or name in self.received}
-
-    def finish(self) -> None:
-        self._release()
-
-    def remove(self) -> None:
-        self._release()
-        for path in self.paths.values():
-            if os.path.exists(path):
-                os.unlink(path)
-
-
-@dataclass
-class ProductSpec:
-    """What :func:`finish_rows` needs beyond the sums: which products, the model's range, the inputs' nodata."""
-
-    products: tuple[str, ...]
-    disp_range: tuple[int, int] | None = None
-    left_nodata: float | None = None
-    right_nodata: float | None = None
-    lr_threshold: float = 1.0
-
-
-def finish_rows(sums: dict[str, np.ndarray], left_rows: np.ndarray, right_rows: np.ndarray | None,
-                spec: ProductSpec) -> dict[str, np.ndarray]:
-    """The output rows of every product from the accumulated sums of those rows: disparities are
-    sum / weights with −999 where no tile counted or the view holds no data; confidence and validity
-    come from :func:`rsadapt.predict.confidence.lr_products`. Row-local: any banding gives the same bits.
-    ``right_rows`` (the right image's rows) is needed only with a right view."""
-    wts = sums["weights"]
-    lr = "confidence" in spec.products or "validity" in spec.products
-    wanted = {"left"} | ({"right"} if lr or "disp_right" in spec.products else set())
-    left_has = data_mask(left_rows, spec.left_nodata)
-    right_has = data_mask(right_rows, spec.right_nodata) if "right" in wanted else None
-    out: dict[str, np.ndarray] = {}
-    views = {}
-    for view, has_data in (("left", left_has), ("right", right_has)):
-        if view not in sums or view not in wanted:
-            continue
-        with np.errstate(invalid="ignore", divide="ignore"):
-            d = sums[view] / wts
-        bad = (wts <= 0) | ~has_data | ~np.isfinite(d)
-        views[view] = np.where(bad, np.nan, d).astype(np.float32)
-        d[bad] = OUTPUT_NODATA
-        out["disp" if view == "left" else "disp_right"] = d.astype(np.float32, copy=False)
-    if lr:
-        net_conf = None
-        if "confidence" in sums:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                net_conf = sums["confidence"] / wts
-        validity, confidence = lr_products(views["left"], views["right"], left_has & (wts > 0), right_has,
-                                           disp_range=spec.disp_range, network_confidence=net_conf,
-                                           threshold=spec.lr_threshold)
-        confidence[~np.isfinite(confidence)] = OUTPUT_NODATA
-        out["confidence"], out["validity"] = confidence, validity
-    return {name: out[name] for name in spec.products}
 
 
 def write_tiled_tiff(path: Path, tiles: Iterator[np.ndarray], height: int, width: int, georef: dict,
@@ -226,13 +57,13 @@ def write_tiled_tiff(path: Path, tiles: Iterator[np.ndarray], height: int, width
     return tmp
 
 
-def tiles_of(rows_of, product: str, height: int, width: int, dtype) -> Iterator[np.ndarray]:
-    """Row-major 256×256 tiles of one product; ``rows_of(y0, y1, product)`` returns that product's rows
-    (each output file is written in its own pass, so a pass computes and reads only what its product needs)."""
+def tiles_of(rows_of, output: Output, height: int, width: int) -> Iterator[np.ndarray]:
+    """Row-major 256×256 tiles of one output; ``rows_of(y0, y1, output)`` returns that output's rows
+    (each output file is written in its own pass, so a pass computes and reads only what its output needs)."""
     for y0, y1 in row_bands(height, WRITE_TILE):
-        rows = rows_of(y0, y1, product)
+        rows = rows_of(y0, y1, output)
         for x0 in range(0, width, WRITE_TILE):
-            yield np.ascontiguousarray(rows[:, x0:x0 + WRITE_TILE], dtype=dtype)
+            yield np.ascontiguousarray(rows[:, x0:x0 + WRITE_TILE], dtype=output.dtype)
 
 
 def georef_of(path: Path) -> dict:
@@ -276,13 +107,13 @@ GIB = 2 ** 30
 def buffer_bytes(outputs: SceneOutputs, height: int, width: int) -> int:
     """Disk the accumulators of one scene take beside its output: one float32 map per predicted view (left;
     right with a right view or the left-right check; the network confidence with the check) and the weights."""
-    maps = 2 + int(outputs.needs_right) + int(outputs.needs_lr)
+    maps = len(outputs.views) + 1
     return maps * int(height) * int(width) * 4
 
 
 def product_bytes(outputs: SceneOutputs, height: int, width: int) -> int:
     """The outputs' pixels uncompressed (their most on disk, and the size of the band files of a run in bands)."""
-    return sum(np.dtype(PRODUCTS[name][0]).itemsize for name, _ in outputs.items()) * int(height) * int(width)
+    return sum(np.dtype(o.dtype).itemsize for o in outputs.outputs) * int(height) * int(width)
 
 
 def free_bytes(folder) -> int | None:
@@ -330,11 +161,11 @@ def check_scene_disk(outputs: SceneOutputs, height: int, width: int, left_path, 
 def write_products(outputs: SceneOutputs, rows_of, height: int, width: int, left_path, right_path) -> None:
     """Every output of a scene, written from ``rows_of`` and renamed into place together (or not at all)."""
     with OutputSet() as staged:
-        for name, path in outputs.items():
-            dtype, nodata = PRODUCTS[name]
-            georef = georef_of(right_path if name == "disp_right" else left_path)
-            staged.stage_temp(write_tiled_tiff(path, tiles_of(rows_of, name, height, width, dtype), height, width,
-                                               georef, dtype=dtype, nodata=nodata), path)
+        for output in outputs.outputs:
+            path = outputs.paths[output.name]
+            georef = georef_of(right_path if output.georef == "right" else left_path)
+            staged.stage_temp(write_tiled_tiff(path, tiles_of(rows_of, output, height, width), height, width,
+                                               georef, dtype=output.dtype, nodata=output.nodata), path)
         staged.commit()
 
 
@@ -365,20 +196,14 @@ def input_nodata(path, nodata: float | None) -> float | None:
     return nodata if nodata is not None else image_info(path).nodata
 
 
-def product_spec(model, outputs: SceneOutputs, left_nodata, right_nodata, lr_threshold: float = 1.0) -> ProductSpec:
-    disp_range = getattr(model, "disp_range", None)
-    return ProductSpec(tuple(name for name, _ in outputs.items()),
-                       tuple(int(v) for v in disp_range) if disp_range is not None else None,
-                       left_nodata, right_nodata, float(lr_threshold))
-
-
 def predict_scene(model, left_path, right_path, out_path, *, right_out=None, confidence_out=None, validity_out=None,
                   tile: int = DEFAULT_TILE, overlap: int | str = PREDICT_OVERLAP, ramp: str = "linear", device=None,
                   progress: bool | None = None, nodata: float | None = None,
-                  lr_threshold: float = 1.0, tta=()) -> dict[str, Any]:
+                  lr_threshold: float = 1.0, tta=(), **more_outputs) -> dict[str, Any]:
     """Predict the left disparity of a scene into a float32 GeoTIFF; with ``right_out`` also the right
     view, with ``confidence_out`` / ``validity_out`` the confidence map and validity bitmask
-    (:mod:`rsadapt.predict.confidence`; they need the right view, predicted for them).
+    (:mod:`rsadapt.predict.confidence`; they need the right view, predicted for them); ``more_outputs``:
+    the paths of outputs registered beside them (:attr:`rsadapt.predict.outputs.Output.keyword`).
 
     The outputs carry the left image's georeference (the right output the right image's; GeoTIFF,
     JPEG2000, VRT...: CRS, transform or GCPs, RPCs; two views in different CRSs are refused), have
@@ -389,20 +214,19 @@ def predict_scene(model, left_path, right_path, out_path, *, right_out=None, con
     against the scene's accumulators (float32 maps of the scene, :func:`buffer_bytes`). Returns a summary
     (size, tiles, seconds, Mpx/s).
     """
-    with FolderLease(output_folders([out_path, right_out, confidence_out, validity_out])) as lease:
-        return _predict_scene(model, left_path, right_path, out_path, right_out=right_out,
-                              confidence_out=confidence_out, validity_out=validity_out, tile=tile, overlap=overlap,
-                              ramp=ramp, device=device, progress=progress, nodata=nodata,
-                              lr_threshold=lr_threshold, tta=tta, lease=lease)
+    outputs = outputs_of_keywords(out_path, dict(right_out=right_out, confidence_out=confidence_out,
+                                                 validity_out=validity_out, **more_outputs), "predict_scene")
+    with FolderLease(output_folders(p for _, p in outputs.items())) as lease:
+        return _predict_scene(model, left_path, right_path, outputs, tile=tile, overlap=overlap, ramp=ramp,
+                              device=device, progress=progress, nodata=nodata, lr_threshold=lr_threshold, tta=tta,
+                              lease=lease)
 
 
-def _predict_scene(model, left_path, right_path, out_path, *, right_out, confidence_out, validity_out, tile, overlap,
-                   ramp, device, progress, nodata, lr_threshold, tta, lease) -> dict[str, Any]:
+def _predict_scene(model, left_path, right_path, outputs: SceneOutputs, *, tile, overlap, ramp, device, progress,
+                   nodata, lr_threshold, tta, lease) -> dict[str, Any]:
     from ..io import open_raster
 
     left_path, right_path = Path(left_path), Path(right_path)
-    outputs = SceneOutputs(Path(out_path), *(Path(p) if p is not None else None
-                                             for p in (right_out, confidence_out, validity_out)))
     check_scene_outputs(left_path, right_path, outputs)
     for folder in output_folders(p for _, p in outputs.items()):  # the ones check_scene_outputs created
         lease.add(folder)
@@ -415,32 +239,27 @@ def _predict_scene(model, left_path, right_path, out_path, *, right_out, confide
             overlap = resolve_overlap(model, tile, overlap, [(h, w)])
         tiler = TiledPredictor(model, tile=tile, overlap=overlap, ramp=ramp, device=device, progress=progress,
                                tta=tta)
-        spec = product_spec(model, outputs, left_nodata, right_nodata, lr_threshold)
+        spec = row_spec(model, left_nodata, right_nodata, lr_threshold)
         check_scene_disk(outputs, h, w, left_path)
         warn_nonfinite(left_path, left)
         warn_nonfinite(right_path, right)
-        views = ("left",) + (("right",) if outputs.needs_right else ()) + (("confidence",) if outputs.needs_lr else ())
+        views = outputs.views
         acc = MemmapAccumulator(outputs.disp.parent, h, w, views)
         try:
-            tiler.run(left, right, accumulate=acc, want_right=outputs.needs_right, left_nodata=left_nodata,
-                      right_nodata=right_nodata, want_confidence=outputs.needs_lr)
+            tiler.run(left, right, accumulate=acc, want_right="right" in views, left_nodata=left_nodata,
+                      right_nodata=right_nodata, want_confidence="confidence" in views)
             acc.finish()
 
-            def rows_of(y0, y1, product):
-                needs_right = outputs.needs_right and product != "disp"
-                return finish_rows(acc.sums(y0, y1), read_rows(left, y0, y1),
-                                   read_rows(right, y0, y1) if needs_right else None,
-                                   replace(spec, products=(product,)))[product]
+            def rows_of(y0, y1, output: Output):
+                return finish_rows(acc.sums(y0, y1, output.views), read_rows(left, y0, y1),
+                                   read_rows(right, y0, y1) if output.needs_right else None, spec,
+                                   (output.name,))[output.name]
 
             write_products(outputs, rows_of, h, w, left_path, right_path)
         finally:
             acc.remove()
     seconds = time.perf_counter() - start
-    summary = {"left": str(left_path), "right": str(right_path), "out": str(outputs.disp),
-               "right_out": str(outputs.disp_right) if outputs.disp_right is not None else None}
-    for name in ("confidence", "validity"):
-        if getattr(outputs, name) is not None:
-            summary[name] = str(getattr(outputs, name))
+    summary = {"left": str(left_path), "right": str(right_path), **outputs.summary()}
     summary.update({"height": h, "width": w, "tiles": len(tiler.windows(h, w)), "tile": tiler.tile,
                     "overlap": tiler.overlap, "seconds": seconds,
                     "mpx_per_s": h * w / 1e6 / seconds if seconds > 0 else float("inf")})

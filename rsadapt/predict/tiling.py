@@ -32,6 +32,7 @@ import torch
 
 from ..errors import RsadaptError
 from ..utils import MEMORY_LIMIT_ENV, memory_limit  # noqa: F401  (MEMORY_LIMIT_ENV re-exported)
+from .accumulate import VIEWS, BandSums, blended
 from .geometry import (DEFAULT_OVERLAP, DEFAULT_TILE, RAMPS, blend_weights, check_tiling, model_divisor, row_bands,
                        tile_starts)
 
@@ -361,40 +362,18 @@ class TiledPredictor:
             lw, rw = _zscore(lw, norm.left), _zscore(rw, norm.right)
         return lw, rw
 
-    def predict_arrays(self, left: np.ndarray, right: np.ndarray, *, want_right: bool = False,
-                       nodata: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """In-memory tiling of H×W×C arrays (evaluation of large test images): ``(d_left, d_right)``,
-        float32 H×W with NaN where the view holds no data."""
-        views = self.predict_views(left, right, want_right=want_right, nodata=nodata)
-        return views["left"], views.get("right")
-
     def predict_views(self, left: np.ndarray, right: np.ndarray, *, want_right: bool = False,
                       want_confidence: bool = False, nodata: float | None = None) -> dict[str, np.ndarray]:
         """In-memory tiling: ``{"left": d, "right": d_r, "confidence": c}`` (the last two when asked for and,
         for the network confidence, available), float32 H×W with NaN where the view holds no data."""
         lr, rr = ArrayRaster(left), ArrayRaster(right)
         h, w = lr.shape[:2]
-        acc: dict[str, np.ndarray] = {}
-        wsum = np.zeros((h, w), np.float32)
-
-        def accumulate(view, y0, y1, x0, x1, weighted, weights):
-            if view not in acc:
-                acc[view] = np.zeros((h, w), np.float32)
-            acc[view][y0:y1, x0:x1] += weighted
-            if view == "left":
-                wsum[y0:y1, x0:x1] += weights
-
-        self.run(lr, rr, accumulate=accumulate, want_right=want_right, left_nodata=nodata, right_nodata=nodata,
+        acc = BandSums(0, h, w)
+        self.run(lr, rr, accumulate=acc, want_right=want_right, left_nodata=nodata, right_nodata=nodata,
                  want_confidence=want_confidence)
-        out = {}
-        for view in ("left", "right", "confidence"):
-            if view == "left" or view in acc:
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    d = acc.get(view, np.zeros((h, w), np.float32)) / wsum
-                has_data = data_mask((rr if view == "right" else lr).array, nodata)
-                d[(wsum <= 0) | ~has_data] = np.nan
-                out[view] = d
-        return out
+        sums = acc.sums()
+        return {view: blended(sums.get(view), sums["weights"], data_mask((rr if view == "right" else lr).array, nodata))
+                for view in VIEWS if view == "left" or view in sums}
 
 
 def _prefetched(items: list, prepare: Callable, depth: int):

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import RsadaptError
+from ..model_name import split_model_name_tag
 from .predicted import PredictConfig, parse_predict
 
 TOP_KEYS = ("models", "test_sets", "train_overrides", "domains", "eval", "title", "predict")
@@ -151,7 +152,7 @@ def parse_study(data: Any, where: str = "study") -> StudyConfig:
             if not isinstance(spec, str) or not spec:
                 raise RsadaptError(f"{w}.model must be a zoo tag or a model directory")
             card_set, card_manner = _card_training(spec)
-            models.append(StudyModel(name=entry.get("name") or spec, arch=entry.get("arch", spec.split(".")[0]),
+            models.append(StudyModel(name=entry.get("name") or spec, arch=entry.get("arch", split_model_name_tag(spec)[0]),
                                      train_set=entry.get("train_set", card_set),
                                      manner=entry.get("manner", card_manner),
                                      model=spec, label=entry.get("name") or spec))

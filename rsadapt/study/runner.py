@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import RsadaptError
+from ..model_name import local_dir
 from .config import StudyConfig, StudyModel, load_study, parse_study
 from .predicted import distances, markdown_predicted, model_ce, predicted_table
 from .tables import Row, build_table, csv_table, markdown_table, scatter_plot, scatter_points
@@ -70,7 +71,8 @@ def train_or_reuse(model: StudyModel, cfg: StudyConfig, runs_dir: Path, *, quiet
 
 
 def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *, quiet: bool) -> dict[str, dict]:
-    from ..evaluate import evaluate, json_ready, resolve_model
+    from ..evaluate import evaluate, json_ready
+    from ..resolver import resolve_model
 
     out, todo = {}, []
     for t in cfg.test_sets:
@@ -174,7 +176,7 @@ def run_study(config, out_dir, *, results: dict[tuple[str, str], dict] | None = 
         for m in cfg.models:
             if m.train is not None:
                 digest, final = train_or_reuse(m, cfg, out_dir / "runs", quiet=quiet, train_fn=train_fn)
-                m.model = f"local-dir:{final}"
+                m.model = local_dir(final)
                 key = digest
             else:
                 key = _safe(m.model)

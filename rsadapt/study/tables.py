@@ -12,8 +12,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..losses import LABEL_FREE_MANNERS
+
 METRICS = ("epe", "d1")
-UNSUPERVISED = ("unsupervised", "unsupervised_attention")
 
 
 @dataclass
@@ -123,7 +124,7 @@ def scatter_points(rows: list[Row], tests: list[str], table) -> list[dict]:
     """(supervised EPE, unsupervised EPE) of every arch × train set × test set that has both manners."""
     by_key: dict[tuple[str, str], dict[str, Row]] = {}
     for row in rows:
-        group = "unsupervised" if row.manner in UNSUPERVISED else row.manner
+        group = "unsupervised" if row.manner in LABEL_FREE_MANNERS else row.manner
         by_key.setdefault((row.arch, row.train_set), {})[group] = row
     points = []
     for (arch, train_set), manners in by_key.items():

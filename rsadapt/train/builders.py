@@ -3,7 +3,6 @@ learning-rate schedule."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -27,13 +26,10 @@ def _band_count(dataset) -> int:
     return int(bands) if bands else int(dataset[0]["left"].shape[0])
 
 
-def _is_zoo_reference(arch: str) -> bool:
-    return arch.startswith("local-dir:") or "." in arch or "/" in arch or Path(arch).is_dir()
-
-
 def build_model(cfg: dict[str, Any], train_set, *, quiet: bool = True) -> torch.nn.Module:
     """The SatelliteModel to train: a fresh architecture adapted per ``adapter``, or a zoo tag / local
     dir loaded with its weights (re-adapted when ``adapter`` asks for another range or normalisation)."""
+    from .. import resolver
     from ..adapter import adapt, compute_stats
 
     arch = cfg["model"]["arch"]
@@ -47,12 +43,10 @@ def build_model(cfg: dict[str, Any], train_set, *, quiet: bool = True) -> torch.
             return compute_stats(train_set, max_samples=256, progress=not quiet, source=cfg["data"]["train"])
         return None
 
-    if _is_zoo_reference(arch):
-        from ..zoo import load_model
-
+    if resolver.parse(arch).kind != "arch":
         # the training set's band count: a 3-band model fine-tuned on 1-band pairs has its input convs refitted
-        model = load_model(arch, pretrained=cfg["model"]["pretrained"], disp_range=adapter["disp_range"],
-                           in_chans=_band_count(train_set), **cfg["model"]["kwargs"])
+        model = resolver.load_trained(arch, pretrained=cfg["model"]["pretrained"], disp_range=adapter["disp_range"],
+                                      in_chans=_band_count(train_set), **cfg["model"]["kwargs"])
         card = model.card
         if adapter["stats"] or (adapter["normalization"] or card.normalization.mode) != card.normalization.mode:
             # another normalisation than the card's: re-wrap the loaded network (its weights are kept)
@@ -93,11 +87,3 @@ def learning_rate(cfg: dict[str, Any], epoch: int) -> float:
         return float(optim["lr"])
     decayed = optim["lr"] * optim["gamma"] ** (epoch // optim["step_size"])
     return float(max(optim["min_lr"], decayed)) if math.isfinite(decayed) else float(optim["min_lr"])
-
-
-def select_device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RsadaptError("device: 'cuda' requested but no GPU is available (use 'auto' or 'cpu')")
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    return torch.device(name)

@@ -15,9 +15,9 @@ import math
 from typing import Any
 
 from ..errors import RsadaptError
+from ..losses import MANNERS
 
 NoneType = type(None)
-MANNERS = ("supervised", "unsupervised", "unsupervised_attention")
 CRITERIA = ("consistency", "val_loss", "none")
 
 # Adam settings of the study: fine-tuning from a pretrained model at a fixed 1e-6; from scratch 1e-4

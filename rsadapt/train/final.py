@@ -19,7 +19,7 @@ def _finite(metrics: dict[str, Any]) -> dict[str, Any]:
 
 def select_and_measure(trainer, best: Path | None) -> dict[str, Any]:
     """Load the selected weights into the model and measure them (every rank takes part)."""
-    from .evaluation import evaluate
+    from .validation import validate
 
     if best is not None:
         load_weights(trainer.model, best)
@@ -34,7 +34,7 @@ def select_and_measure(trainer, best: Path | None) -> dict[str, Any]:
 
         metrics["test"] = {}
         for spec in trainer.cfg["data"]["test"]:
-            measured = evaluate(trainer.model, load_dataset(spec), loss_fn=None, ctx=trainer.ctx, device=trainer.device,
+            measured = validate(trainer.model, load_dataset(spec), loss_fn=None, ctx=trainer.ctx, device=trainer.device,
                                 batch_size=trainer.cfg["data"]["val_batch_size"], autocast=trainer.autocast,
                                 ce_fn=trainer.ce_fn)
             metrics["test"][spec] = _finite(measured)

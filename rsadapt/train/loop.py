@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import RsadaptError
+from ..resolver import check_device
 from ..utils import atomic_write_text
 from . import builders
 from .checkpoint import checkpoint_paths, list_checkpoints, load_checkpoint, save_checkpoint, save_weights
@@ -23,8 +24,8 @@ from .config import config_hash, resolve_config
 from .data import EpochOrder, SeededSamples, epoch_loader, train_transform_factory
 from .distributed import DistContext, setup_distributed
 from .early_stop import EarlyStopState
-from .evaluation import evaluate
 from .logs import plot_curves, write_metrics
+from .validation import validate
 
 KILL_ENV = "RSADAPT_TEST_KILL_AT_STEP"  # tests: checkpoint then os._exit at this step (a crash)
 
@@ -53,12 +54,9 @@ class _LossModule(torch.nn.Module):
         super().__init__()
         self.model = model
         self.loss_fn = loss_fn
-        self.last_terms: dict[str, float] = {}
 
     def forward(self, batch: dict[str, Any]) -> torch.Tensor:
-        result = self.loss_fn(self.model, batch)
-        self.last_terms = dict(result.terms)
-        return result.total
+        return self.loss_fn(self.model, batch).total
 
 
 def seed_everything(seed: int) -> None:
@@ -105,11 +103,13 @@ def run_training(config: dict, out_dir, *, resume: bool = False, quiet: bool = F
     """Train per ``config`` (a user or resolved config) into ``out_dir``.
 
     ``model`` / ``train_set`` / ``val_set`` / ``loss_fn`` / ``ce_fn`` replace what the config would
-    build (Python callers with their own objects; the config's names are then only recorded).
+    build (Python callers with their own objects; the config's names are then only recorded). ``model``
+    may also be a callable returning the model, called where the trainer would build it (after seeding:
+    a network built there draws the random numbers the trainer's own build would).
     """
     resolved = resolve_config(config)
     run_dir = Path(out_dir)
-    device = builders.select_device(resolved["device"])
+    device = check_device(resolved["device"], key="device", allow_auto=True)
     ctx = setup_distributed(device)
     if ctx.enabled and device.type == "cuda":
         device = torch.device("cuda", ctx.local_rank)
@@ -156,6 +156,8 @@ class _Trainer:
         self.val_set = val_set if val_set is not None else train_set
         if model is None:
             model = builders.build_model(cfg, train_set, quiet=not self.interactive)
+        elif not isinstance(model, torch.nn.Module):
+            model = model()
         self.model = model.to(device)
         self.loss_fn = loss_fn if loss_fn is not None else builders.build_loss_fn(cfg, self.model)
         self.ce_fn = ce_fn
@@ -222,7 +224,7 @@ class _Trainer:
         self.say(f"resumed {self.run_dir} at step {self.step} (epoch {self.epoch + 1}, batch {self.step_in_epoch})")
 
     # -- evaluation and early stop -------------------------------------------------------------------
-    def evaluate_now(self) -> None:
+    def validate_now(self) -> None:
         spe = self.order.steps_per_epoch
         row: dict[str, Any] = {"step": self.step, "epoch": self.epoch + (1 if self.step_in_epoch == spe else 0),
                                "epoch_float": round(self.step / spe, 6),
@@ -231,7 +233,7 @@ class _Trainer:
         data = self.cfg["data"]
         devices = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices):  # evaluating never moves the training RNG
-            row.update(evaluate(self.model, self.val_set, loss_fn=self.loss_fn, ctx=self.ctx, device=self.device,
+            row.update(validate(self.model, self.val_set, loss_fn=self.loss_fn, ctx=self.ctx, device=self.device,
                                 batch_size=data["val_batch_size"], max_samples=data["val_max_samples"],
                                 ce_fn=self.ce_fn, autocast=self.autocast,
                                 loss_needs_gt=self.cfg["manner"] == "supervised"))
@@ -300,7 +302,7 @@ class _Trainer:
         if resume:
             self.restore()
         elif cfg["early_stop"]["eval_at_start"]:
-            self.evaluate_now()
+            self.validate_now()
         stop_reason = "early_stop" if self.stopper.stop else ""
         while not stop_reason and self.epoch < cfg["epochs"] and self.step < max_steps:
             for group in self.optimizer.param_groups:
@@ -318,7 +320,7 @@ class _Trainer:
                 bar.set_postfix(loss=f"{loss:.4g}", refresh=False)
                 end_of_epoch = self.step_in_epoch == spe
                 if self.eval_due(end_of_epoch):
-                    self.evaluate_now()
+                    self.validate_now()
                 if self.stopper.stop:
                     stop_reason = self.stopper.reason
                 elif self.step >= max_steps:
@@ -338,7 +340,7 @@ class _Trainer:
         from .final import select_and_measure, write_final
 
         if not self.history or self.history[-1]["step"] != self.step:
-            self.evaluate_now()
+            self.validate_now()
         steps = list_checkpoints(self.run_dir)
         if not steps or steps[-1] != self.step:
             self.checkpoint()

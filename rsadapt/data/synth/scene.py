@@ -42,7 +42,6 @@ class Scene:
     material: np.ndarray     # H×W uint8 index into presets.SPECTRA
     albedo: np.ndarray       # H×W float32 multiplicative brightness (per object and fine texture)
     building: np.ndarray     # H×W int32 building id (0 = none)
-    roads_angle: float       # radians, grid orientation
     cars: dict               # car layer parameters, re-drawn per view for moving cars
     gsd: float
 
@@ -117,8 +116,7 @@ def make_scene(rng: np.random.Generator, region: RegionPreset, shape: tuple[int,
     _fine_texture(rng, lots.inside, albedo, gsd)
     cars = _cars(rng, grid, lane_centre, gsd)
     dsm = (terrain + surface).astype(np.float32)
-    return Scene(dsm, terrain.astype(np.float32), material, albedo.astype(np.float32), lots.building, grid.theta,
-                 cars, gsd)
+    return Scene(dsm, terrain.astype(np.float32), material, albedo.astype(np.float32), lots.building, cars, gsd)
 
 
 def _road_grid(rng, region: RegionPreset, shape, gsd: float) -> _Grid:

@@ -21,7 +21,7 @@ def _ce_default() -> Callable:
 
 
 @torch.no_grad()
-def evaluate(model: torch.nn.Module, dataset, *, loss_fn: Callable | None, ctx: DistContext,
+def validate(model: torch.nn.Module, dataset, *, loss_fn: Callable | None, ctx: DistContext,
              device: torch.device, batch_size: int = 1, max_samples: int | None = None,
              want_ce: bool = True, ce_fn: Callable | None = None, autocast=None,
              loss_needs_gt: bool = False) -> dict[str, float]:

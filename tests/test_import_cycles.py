@@ -222,7 +222,7 @@ def test_layer_checker_sees_an_upward_import():
 def test_the_layers_rank_the_issue_edges_upward():
     """The three imports the layering was written against would fail it."""
     for importer, imported in (("rsadapt.predict.arrays", "rsadapt.evaluate.core"),
-                               ("rsadapt.predict.distributed", "rsadapt.train.distributed"),
+                               ("rsadapt.predict.distributed", "rsadapt.train.loop"),
                                ("rsadapt.data.inspect", "rsadapt.api")):
         assert layer_of(imported) > layer_of(importer), (importer, imported)
 

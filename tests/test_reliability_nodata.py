@@ -424,14 +424,13 @@ def test_failed_adapt_leaves_nothing_so_the_retry_runs(nan_target, start_model, 
 def test_killed_adapt_resumes_to_the_uninterrupted_result(nan_target, start_model, tmp_path, capsys):
     from safetensors.torch import load_file
 
-    from rsadapt.train.loop import KILL_ENV
-
     zero_root = nan_target[1]
     reference, killed = tmp_path / "reference", tmp_path / "killed"
     assert main(_adapt_args(zero_root, start_model, reference)) == 0
-    env = dict(os.environ, **{KILL_ENV: "3", "OMP_NUM_THREADS": str(torch.get_num_threads())})
-    proc = subprocess.run([sys.executable, "-m", "rsadapt", *_adapt_args(zero_root, start_model, killed)], env=env,
-                          capture_output=True, text=True, timeout=300)
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
+    driver = Path(__file__).parent / "kill_driver.py"  # the trainer crashes right after its step-3 checkpoint
+    proc = subprocess.run([sys.executable, str(driver), "3", "-m", *_adapt_args(zero_root, start_model, killed)],
+                          env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 17, proc.stderr  # killed after the step-3 checkpoint
     assert (killed / "run").is_dir() and not (killed / "final").exists()
     # a plain retry is refused in one line that says how to continue, and changes nothing

@@ -14,7 +14,6 @@ import test_train_support as S
 from test_train_support import standin_plugin  # noqa: F401  (module fixture)
 from rsadapt.train import run_training
 from rsadapt.train.checkpoint import checkpoint_paths, list_checkpoints
-from rsadapt.train.loop import KILL_ENV
 
 pytestmark = pytest.mark.usefixtures("standin_plugin")
 SUPPORT = Path(S.__file__)
@@ -24,10 +23,10 @@ CONFIG = S.base_config(epochs=2, steps_per_epoch=4, data__flip=True, data__jitte
 
 
 def _run_cli_killed(config_path: Path, run_dir: Path, kill_at: int) -> subprocess.CompletedProcess:
-    env = dict(os.environ, **{KILL_ENV: str(kill_at), "OMP_NUM_THREADS": str(torch.get_num_threads()),
-                              "PYTHONPATH": os.pathsep.join([str(SUPPORT.parent), os.environ.get("PYTHONPATH", "")])})
-    return subprocess.run([sys.executable, str(SUPPORT), "train", "--config", str(config_path), "--out", str(run_dir),
-                           "--quiet"], env=env, capture_output=True, text=True, timeout=120)
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()), PYTHONPATH=os.pathsep.join([str(SUPPORT.parent), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run([sys.executable, str(SUPPORT.parent / "kill_driver.py"), str(kill_at), str(SUPPORT), "train",
+                           "--config", str(config_path), "--out", str(run_dir), "--quiet"], env=env,
+                          capture_output=True, text=True, timeout=120)
 
 
 def test_killed_run_resumes_bit_identical(tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import random
 import sys
 from dataclasses import dataclass, field
@@ -22,12 +21,11 @@ from . import builders
 from .checkpoint import checkpoint_paths, list_checkpoints, load_checkpoint, save_checkpoint, save_weights
 from .config import config_hash, resolve_config
 from .data import EpochOrder, SeededSamples, epoch_loader, train_transform_factory
-from .distributed import DistContext, setup_distributed
+from ..parallel import DistContext, setup_distributed
 from .early_stop import EarlyStopState
 from .logs import plot_curves, write_metrics
 from .validation import validate
 
-KILL_ENV = "RSADAPT_TEST_KILL_AT_STEP"  # tests: checkpoint then os._exit at this step (a crash)
 
 
 class TrainingDiverged(RsadaptError):
@@ -181,7 +179,6 @@ class _Trainer:
         self.history: list[dict[str, Any]] = []
         self.step = self.epoch = self.step_in_epoch = 0
         self.loss_sum, self.loss_count = 0.0, 0
-        self.kill_at = int(os.environ.get(KILL_ENV, "0") or 0)
 
     # -- helpers -----------------------------------------------------------------------------------
     def autocast(self):
@@ -327,10 +324,8 @@ class _Trainer:
                     stop_reason = "max_steps" if cfg["max_steps"] else "epochs"
                 if end_of_epoch:
                     self.epoch, self.step_in_epoch = self.epoch + 1, 0
-                if self.checkpoint_due(end_of_epoch) or stop_reason or self.step == self.kill_at:
+                if self.checkpoint_due(end_of_epoch) or stop_reason:
                     self.checkpoint()
-                if self.step == self.kill_at:
-                    os._exit(17)
                 if stop_reason:
                     break
             bar.close()

@@ -11,7 +11,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from .data import collate
-from .distributed import DistContext
+from ..parallel import DistContext
 
 
 def _ce_default() -> Callable:

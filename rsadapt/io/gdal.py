@@ -12,11 +12,7 @@ rasterio is imported lazily: reading an uncompressed TIFF, a PNG or a PFM never 
 """
 from __future__ import annotations
 
-import io as _bytesio
 import os
-import threading
-import warnings
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -24,8 +20,10 @@ import numpy as np
 
 from ..errors import RsadaptError
 from ..utils import OutputError, check_whole_read
-from ._common import existing_file, output_path
-from .tags import ImageInfo, georef_extratags, georef_of_page
+from ._common import output_path
+from .gdal_georef import _apply_geo, geo_of_georef, georef_of_dataset
+from .gdal_open import _nodata, _one_line, _quiet, open_dataset
+from .tags import ImageInfo
 
 # Types GDAL 3.10 stores in a GeoTIFF (no float16, no bool).
 GDAL_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float32", "float64")
@@ -33,81 +31,6 @@ GDAL_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", 
 _COMPRESSION = {None: None, "none": None, "deflate": "DEFLATE", "adobe_deflate": "DEFLATE", "zlib": "DEFLATE",
                 "lzw": "LZW", "zstd": "ZSTD", "packbits": "PACKBITS", "lzma": "LZMA", "lerc": "LERC",
                 "jpeg": "JPEG", "webp": "WEBP"}
-_OPEN_LOCK = threading.Lock()
-
-
-def _one_line(exc: BaseException) -> str:
-    """One line saying why: rasterio's "See previous exception" is replaced by GDAL's own message."""
-    parts, seen = [], 0
-    while exc is not None and seen < 5:
-        text = " ".join(str(exc).split())
-        if text and "see previous exception" not in text.lower():
-            parts.append(text)
-        exc, seen = exc.__cause__ or exc.__context__, seen + 1
-    return "; ".join(dict.fromkeys(parts)) or "unreadable"
-
-
-def rasterio_module():
-    """rasterio, imported on first use; an RsadaptError when it is missing (it is a core dependency)."""
-    try:
-        import rasterio
-        import rasterio.shutil  # noqa: F401 - used for COG copies
-    except ImportError as exc:  # pragma: no cover - a broken install
-        raise RsadaptError(f"rasterio (GDAL) is needed for this file and cannot be imported: {_one_line(exc)} "
-                           f"(pip install rasterio)") from None
-    return rasterio
-
-
-@contextmanager
-def _quiet():
-    """No NotGeoreferencedWarning for plain images (most stereo pairs carry no CRS)."""
-    rasterio = rasterio_module()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
-        yield rasterio
-
-
-@contextmanager
-def open_dataset(path, what: str = "raster"):
-    """A rasterio dataset open for reading; every failure (missing, not a raster GDAL knows, corrupt) is a
-    one-line RsadaptError naming the file."""
-    p = existing_file(path)
-    with _quiet() as rasterio:
-        try:
-            ds = rasterio.open(p)
-        except Exception as exc:  # noqa: BLE001 - RasterioIOError, CPLE_* ...: the file is not readable
-            raise RsadaptError(f"cannot read {what} {p}: {_one_line(exc)}") from None
-        try:
-            yield ds
-        except RsadaptError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - decoding errors (corrupt block, truncated codestream...)
-            raise RsadaptError(f"cannot read {what} {p}: {_one_line(exc)}") from None
-        finally:
-            ds.close()
-
-
-@contextmanager
-def open_dataset_or_none(path, what: str = "raster"):
-    """Like :func:`open_dataset`, but ``None`` when GDAL cannot open the file (the caller has another reader);
-    failures inside the block are still RsadaptErrors naming the file."""
-    p = existing_file(path)
-    with _quiet() as rasterio:
-        try:
-            ds = rasterio.open(p)
-        except Exception:  # noqa: BLE001 - not a dataset GDAL opens
-            yield None
-            return
-        try:
-            yield ds
-        except RsadaptError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - any GDAL failure while reading names the file
-            raise RsadaptError(f"cannot read {what} {p}: {_one_line(exc)}") from None
-        finally:
-            ds.close()
-
-
 def dataset_layout(ds, path) -> tuple[tuple[int, int, int], np.dtype]:
     """``((H, W, C), dtype)`` of a dataset whose bands share one type."""
     dtypes = set(ds.dtypes)
@@ -133,11 +56,6 @@ def read_gdal(path, what: str = "image") -> tuple[np.ndarray, float | None]:
         return read_window(ds, 0, shape[0], 0, shape[1], shape, dtype), _nodata(ds)
 
 
-def _nodata(ds) -> float | None:
-    value = ds.nodatavals[0] if ds.count else None
-    return None if value is None else float(value)
-
-
 def bit_depth_of(ds, dtype) -> int:
     """NBITS (11-bit WorldView, 12-bit Pléiades packed in 16) when GDAL knows it, else the type's width."""
     nbits = ds.tags(1, ns="IMAGE_STRUCTURE").get("NBITS") if ds.count else None
@@ -153,99 +71,6 @@ def gdal_info(path):
         (h, w, c), dtype = dataset_layout(ds, path)
         return ImageInfo(height=h, width=w, bands=c, dtype=str(dtype), bit_depth=bit_depth_of(ds, dtype),
                          georef=georef_of_dataset(ds), nodata=_nodata(ds), format=str(ds.driver).lower())
-
-
-# ---------------------------------------------------------------- georeference: GDAL model <-> GeoTIFF tags
-
-def _has_transform(ds) -> bool:
-    return not (ds.transform.is_identity and ds.crs is None)
-
-
-def _dataset_metadata(ds) -> dict[str, str]:
-    """Dataset-level metadata worth carrying: not the TIFFTAG_* items GDAL maps onto baseline TIFF tags
-    (ImageDescription, Software...), which describe the file rather than the scene."""
-    return {k: v for k, v in ds.tags().items() if not k.startswith("TIFFTAG_")}
-
-
-def geo_of_dataset(ds) -> dict[str, Any]:
-    """What GDAL knows of a dataset's place on Earth: crs, transform, gcps, rpcs, metadata (absent keys = none)."""
-    geo: dict[str, Any] = {}
-    gcps, gcps_crs = ds.gcps
-    if gcps:
-        geo["gcps"], geo["gcps_crs"] = gcps, gcps_crs
-    elif _has_transform(ds):
-        geo["transform"] = ds.transform
-        if ds.crs is not None:
-            geo["crs"] = ds.crs
-    if ds.crs is not None and "gcps" not in geo:
-        geo["crs"] = ds.crs
-    if ds.rpcs:
-        geo["rpcs"] = ds.rpcs
-    meta = _dataset_metadata(ds)
-    if meta:
-        geo["metadata"] = meta
-    return geo
-
-
-def _apply_geo(dst, geo: dict[str, Any]) -> None:
-    if geo.get("gcps"):
-        dst.gcps = (geo["gcps"], geo.get("gcps_crs"))
-    else:
-        if geo.get("crs") is not None:
-            dst.crs = geo["crs"]
-        if geo.get("transform") is not None:
-            dst.transform = geo["transform"]
-    if geo.get("rpcs"):
-        dst.rpcs = geo["rpcs"]
-    if geo.get("metadata"):
-        dst.update_tags(**geo["metadata"])
-
-
-def georef_of_dataset(ds) -> dict[str, Any]:
-    """The GeoTIFF tags GDAL would write for ``ds`` (CRS, transform or GCPs, RPCs, metadata, nodata)."""
-    geo = geo_of_dataset(ds)
-    nodata = _nodata(ds)
-    if not geo and nodata is None:
-        return {}
-    from rasterio.io import MemoryFile
-
-    import tifffile
-
-    with _quiet(), _OPEN_LOCK, MemoryFile() as mem:
-        with mem.open(driver="GTiff", width=1, height=1, count=1, dtype="float64", nodata=nodata) as dst:
-            _apply_geo(dst, geo)
-        data = mem.read()
-    with tifffile.TiffFile(_bytesio.BytesIO(data)) as tif:
-        return georef_of_page(tif.pages[0])
-
-
-def geo_of_georef(georef: dict[str, Any] | None) -> dict[str, Any]:
-    """GDAL's reading (crs, transform / gcps, rpcs, metadata) of a GeoTIFF tag dict; nodata is left out."""
-    georef = {k: v for k, v in (georef or {}).items() if k not in ("GDAL_NODATA", 42113)}
-    if not georef:
-        return {}
-    import tifffile
-    from rasterio.io import MemoryFile
-
-    buf = _bytesio.BytesIO()
-    tifffile.imwrite(buf, np.zeros((1, 1), np.uint8), photometric="minisblack", metadata=None, software=False,
-                     extratags=georef_extratags(georef))
-    with _quiet(), _OPEN_LOCK, MemoryFile(buf.getvalue()) as mem, mem.open() as ds:
-        return geo_of_dataset(ds)
-
-
-def crs_of_georef(georef: dict[str, Any] | None):
-    """The CRS (a rasterio ``CRS``) a GeoTIFF tag dict places the image in — its own, or its GCPs' — or
-    None when it has none (RPCs alone, a plain image). GDAL is loaded only for a dict with geo keys."""
-    if not any(k in (georef or {}) for k in ("GeoKeyDirectory", 34735)):
-        return None
-    geo = geo_of_georef(georef)
-    return geo.get("crs") if geo.get("crs") is not None else geo.get("gcps_crs")
-
-
-def read_dataset_georef(path) -> dict[str, Any]:
-    with open_dataset(path, "raster") as ds:
-        return georef_of_dataset(ds)
 
 
 # ---------------------------------------------------------------- writing

@@ -191,7 +191,8 @@ def gdal_series_layout(ds, series, path):
 def _decode(tif, path, engine: str) -> np.ndarray:
     series = tif.series[0]
     if gdal_decodes(series, engine):
-        from .gdal import open_dataset_or_none, read_window
+        from .gdal import read_window
+        from .gdal_open import open_dataset_or_none
 
         with open_dataset_or_none(path, "TIFF") as ds:
             layout = gdal_series_layout(ds, series, path) if ds is not None else None
@@ -255,7 +256,7 @@ def read_georef(path) -> dict[str, Any]:
 
     suffix = Path(path).suffix.lower()
     if suffix in GDAL_SUFFIXES:
-        from .gdal import read_dataset_georef
+        from .gdal_georef import read_dataset_georef
 
         return read_dataset_georef(path)
     if suffix not in (".tif", ".tiff"):
@@ -265,7 +266,7 @@ def read_georef(path) -> dict[str, Any]:
     with open_tiff(path, whole=False) as tif:
         georef = georef_of_page(tif.pages[0])
     if _sidecars(path):
-        from .gdal import read_dataset_georef
+        from .gdal_georef import read_dataset_georef
 
         seen = read_dataset_georef(path)
         for names in _TAG_GROUPS.values():

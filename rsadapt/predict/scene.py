@@ -81,7 +81,7 @@ def georef_of(path: Path) -> dict:
 def check_georef_pair(left_path, right_path) -> None:
     """A one-line error when both views carry a CRS and the two differ (a pair from two projections, or the
     wrong right image): the rows of the two views would not be the same ground lines."""
-    from ..io.gdal import crs_of_georef
+    from ..io.gdal_georef import crs_of_georef
 
     left_crs, right_crs = crs_of_georef(georef_of(left_path)), crs_of_georef(georef_of(right_path))
     if left_crs is None or right_crs is None or left_crs == right_crs:

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rsadapt.nn.fastpath import folded_cached, fused_conv, onednn_inference
 from rsadapt.nn.tf_ops import Conv2dSame, Conv3dSame, batch_norm, pad_same, resize_bilinear
 
 # stereonet_config.py: LeakyReLU(alpha=0.2) everywhere a leaky activation is used.
@@ -49,6 +50,10 @@ class ConvBn(nn.Sequential):
             if add is not None:
                 x = x + add
             return self._activate(x, inplace=False)
+        if onednn_inference(x):  # BN folded once (cached), the residual and the activation fused: one primitive
+            fmt = torch.channels_last_3d if conv.weight.dim() == 5 else torch.channels_last
+            weight, bias = folded_cached(self, conv.weight, bn, 0, memory_format=fmt)
+            return fused_conv(x, conv, weight, bias, self.act, LEAKY_SLOPE, add)
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         weight = conv.weight * scale.view(-1, *([1] * (conv.weight.dim() - 1)))
         x = conv_same(conv, x, weight, bn.bias - bn.running_mean * scale)

@@ -22,6 +22,7 @@ runs, at inference, as one fused primitive on channels-last maps.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .tf_ops import Conv2dSame, Conv3dSame, ConvTranspose3dSame, _transpose_same, pad_same
@@ -144,6 +145,9 @@ def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act
     else:
         padding = list(conv.padding)
     if add is not None:
+        if act not in (None, "relu"):  # oneDNN fuses only a ReLU after the sum: the other activation in place
+            out = conv_add(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups)
+            return F.leaky_relu_(out, slope) if act == "leaky" else out
         return conv_add(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
     return conv_pointwise(x, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
 

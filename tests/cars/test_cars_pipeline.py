@@ -107,7 +107,14 @@ def test_both_orchestrator_modes_give_the_same_dsm(runs):
     import rasterio
 
     with rasterio.open(mp.ambiguity) as a, rasterio.open(dask.ambiguity) as b:
-        np.testing.assert_array_equal(a.read(1), b.read(1))
+        amb_a, amb_b = a.read(1), b.read(1)
+        # pixels without a value: the orchestrators fill them differently (NaN or the layer's nodata, 255),
+        # the same "no value"; where there is one it must be the same
+        none_a = ~np.isfinite(amb_a) | (amb_a == a.nodata)
+        none_b = ~np.isfinite(amb_b) | (amb_b == b.nodata)
+        np.testing.assert_array_equal(none_a, none_b)
+        np.testing.assert_array_equal(amb_a[~none_a], amb_b[~none_b])
+        assert (~none_a).sum() > 0.5 * valid_mp.sum()
 
 
 def test_a_flipped_sign_is_caught_by_the_dsm_check(runs):

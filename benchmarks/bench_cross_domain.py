@@ -101,16 +101,9 @@ def main() -> None:
     text = table(rows, args)
     print(text)
     if args.docs:
-        doc = ROOT / "docs" / "accuracy.md"
-        body = doc.read_text()
-        start, end = "<!-- bench_cross_domain:start -->", "<!-- bench_cross_domain:end -->"
-        block = f"{start}\n\n{text}\n{end}"
-        if start in body and end in body:
-            body = body[: body.index(start)] + block + body[body.index(end) + len(end):]
-        else:
-            body = body.rstrip() + "\n\n### Adapting to another city and another sensor\n\n" + block + "\n"
-        doc.write_text(body)
+        from bench_domains import write_docs_block  # the same marked block in docs/accuracy.md
 
+        write_docs_block("bench_cross_domain", text, "### Adapting to another city and another sensor")
 
 if __name__ == "__main__":
     main()

@@ -95,6 +95,21 @@ def score(model_name: str, model_spec: str, domain: str, pairs: list[dict], key:
     return out
 
 
+def write_docs_block(name: str, text: str, heading: str) -> Path:
+    """``text`` between ``<!-- NAME:start/end -->`` in docs/accuracy.md (appended under ``heading`` the first
+    time); returns the file."""
+    doc = ROOT / "docs" / "accuracy.md"
+    body = doc.read_text()
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    block = f"{start}\n\n{text}\n{end}"
+    if start in body and end in body:
+        body = body[: body.index(start)] + block + body[body.index(end) + len(end):]
+    else:
+        body = body.rstrip() + f"\n\n{heading}\n\n" + block + "\n"
+    doc.write_text(body)
+    return doc
+
+
 def table(results: dict, models: list[str], header: str) -> str:
     from rsadapt.recommend.scores import combine
 
@@ -170,15 +185,7 @@ def main() -> None:
     text = table(results, list(specs), header)
     print(text)
     if args.docs:
-        doc = ROOT / "docs" / "accuracy.md"
-        body = doc.read_text()
-        start, end = "<!-- bench_domains:start -->", "<!-- bench_domains:end -->"
-        block = f"{start}\n\n{text}\n{end}"
-        if start in body and end in body:
-            body = body[: body.index(start)] + block + body[body.index(end) + len(end):]
-        else:
-            body = body.rstrip() + "\n\n## Domain shift, label-free (issue 22)\n\n" + block + "\n"
-        doc.write_text(body)
+        doc = write_docs_block("bench_domains", text, "## Domain shift, label-free (issue 22)")
         print(f"bench_domains: wrote {doc}", file=sys.stderr)
 
 

@@ -21,6 +21,7 @@ import rsadapt
 from rsadapt.cli.main import main
 from rsadapt.errors import RsadaptError
 from rsadapt.io import read_disparity, write_disparity_tiff, write_tiff
+from test_bad_inputs import _snapshot  # the workspace snapshot the table compares
 
 P = ["predict", "--model", "hmsmnet_lite.synth", "--quiet"]
 TINY = ["--model", "hmsmnet_tiny", "--disp-range", "-16", "16", "--normalization", "image"]
@@ -89,10 +90,6 @@ def workspace(tmp_path_factory):
     w = tmp_path_factory.mktemp("bad_predict")
     _build(w)
     return w
-
-
-def _snapshot(w: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(w)): p.read_bytes() for p in sorted(w.rglob("*")) if p.is_file()}
 
 
 def _free(monkeypatch, free: int) -> None:

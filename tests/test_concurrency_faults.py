@@ -25,17 +25,9 @@ from rsadapt import zoo
 from rsadapt.cli.main import main
 from rsadapt.io import read_disparity, write_disparity_tiff, write_tiff
 from rsadapt.predict.ledger import Ledger
+from test_predict_dist import _textured  # the same textured scenes
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _textured(h, w, shift, seed):
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    base = cv2.GaussianBlur(rng.random((h, w + 16, 3)).astype(np.float32), (0, 0), 1.2)
-    base = ((base - base.min()) / (base.max() - base.min()) * 240 + 10).astype(np.uint8)
-    return base[:, 8:8 + w].copy(), base[:, 8 + shift:8 + shift + w].copy()
 
 
 @pytest.fixture(scope="module")

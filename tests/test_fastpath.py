@@ -55,3 +55,57 @@ def test_pytorch_switches_turn_the_onednn_fast_path_off(tag):
     with torch.inference_mode():
         fast = model(left, right).disparity
     assert float((portable - fast).abs().max()) < 1e-3  # the same network, other kernels
+
+
+@pytest.mark.parametrize("kernel,stride,size", [(3, 2, (5, 7, 6)), (2, 2, (4, 3, 5)), (4, 3, (3, 4, 2)),
+                                                ((3, 3, 2), (2, 2, 2), (6, 5, 9))])
+def test_subpixel_transposed_conv_equals_keras_same_transposed_conv(kernel, stride, size):
+    from rsadapt.nn import fastpath
+    from rsadapt.nn.tf_ops import ConvTranspose3dSame
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    gen = torch.Generator().manual_seed(3)
+    conv = ConvTranspose3dSame(6, 4, kernel, stride=stride, bias=False)
+    conv.weight.data = torch.randn(conv.weight.shape, generator=gen)
+    x = torch.randn(1, 6, *size, generator=gen)
+    bias = torch.randn(4, generator=gen)
+    assert fastpath.subpixel_applies(conv.kernel_size, conv.stride, conv.dilation, conv.groups)
+    with torch.no_grad():
+        ref = torch.nn.functional.leaky_relu(conv(x) + bias.view(1, -1, 1, 1, 1), 0.3)
+        got = fastpath.transpose_same_subpixel(x, conv.weight, bias, conv.kernel_size, conv.stride, "leaky", 0.3)
+    assert got.shape == ref.shape == (1, 4, *[n * (stride if isinstance(stride, int) else s)
+                                              for n, s in zip(size, stride if isinstance(stride, tuple)
+                                                              else (stride,) * 3)])
+    assert float((got - ref).abs().max()) < 1e-4 * float(ref.abs().max())
+
+
+def test_subpixel_path_declines_what_it_cannot_compute():
+    from rsadapt.nn import fastpath
+
+    assert not fastpath.subpixel_applies((3, 3, 3), (1, 2, 2), (1, 1, 1), 1)  # k > s + 1 on D: crop offset
+    assert not fastpath.subpixel_applies((1, 3, 3), (2, 2, 2), (1, 1, 1), 1)  # k < s: Keras leaves a gap
+    assert not fastpath.subpixel_applies((3, 3, 3), (2, 2, 2), (2, 1, 1), 1)
+    assert not fastpath.subpixel_applies((3, 3, 3), (2, 2, 2), (1, 1, 1), 2)
+
+
+@pytest.mark.parametrize("kernel,stride", [((1, 3, 3), 1), ((1, 3, 3), (1, 2, 2)), ((1, 5, 3), 1), ((3, 3, 3), 1)])
+def test_fused_3d_conv_equals_the_layers(kernel, stride):
+    """Planar (1, kH, kW) kernels run as 2D convs over the volume's planes; the others as 3D convs."""
+    from rsadapt.nn import fastpath
+    from rsadapt.nn.tf_ops import Conv3dSame
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    gen = torch.Generator().manual_seed(5)
+    conv = Conv3dSame(6, 4, kernel, stride=stride, bias=False)
+    conv.weight.data = torch.randn(conv.weight.shape, generator=gen)
+    x = torch.randn(2, 6, 5, 9, 8, generator=gen)
+    bias = torch.randn(4, generator=gen)
+    with torch.no_grad():
+        ref = torch.relu(conv(x) + bias.view(1, -1, 1, 1, 1))
+        weight = conv.weight.contiguous(memory_format=torch.channels_last_3d)
+        got = fastpath.fused_conv(x, conv, weight, bias, "relu", 0.0)
+    assert got.shape == ref.shape
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    assert float((got - ref).abs().max()) < 1e-4 * float(ref.abs().max())

@@ -175,8 +175,12 @@ class FactorizedAggregation(nn.Module):
         x1 = self.conv3(self.conv2(self.conv1(x)))
         x2 = self.conv6(self.conv5(self.conv4(x1)))
         x3 = self.conv9(self.conv8(self.conv7(x2)))
-        x4 = self.conv11(self.conv10(x3) + x2)
-        x5 = self.conv13(self.conv12(x4) + x1)
+        if torch.is_grad_enabled():
+            x4 = self.conv11(self.conv10(x3) + x2)
+            x5 = self.conv13(self.conv12(x4) + x1)
+        else:  # the skips summed in place: no third volume per level
+            x4 = self.conv11(self.conv10(x3).add_(x2))
+            x5 = self.conv13(self.conv12(x4).add_(x1))
         return self.conv14(x5)
 
 
@@ -208,8 +212,11 @@ class DisparityRegression(nn.Module):
                              persistent=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        b, c, d, h, w = volume.shape  # the 1×1×1 conv as a 1×1 2D one (PyTorch's 3D path is slow for it)
-        cost = F.conv2d(volume.reshape(b, c, d, h * w), self.conv.weight.view(1, c, 1, 1)).view(b, d, h, w)
+        b, c, d, h, w = volume.shape
+        if volume.is_contiguous(memory_format=torch.channels_last_3d):  # the fast path's volumes: C last
+            cost = volume.permute(0, 2, 3, 4, 1) @ self.conv.weight.view(c)
+        else:  # the 1×1×1 conv as a 1×1 2D one (PyTorch's 3D path is slow for it)
+            cost = F.conv2d(volume.reshape(b, c, d, h * w), self.conv.weight.view(1, c, 1, 1)).view(b, d, h, w)
         prob = torch.softmax(-cost, dim=1)
         return (prob * self.candidates).sum(dim=1, keepdim=True)  # B×1×H×W
 

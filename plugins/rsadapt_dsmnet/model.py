@@ -29,7 +29,7 @@ from rsadapt import ScalePrediction, StereoOutput
 from rsadapt.errors import RsadaptError
 from rsadapt.nn import check_in_chans, crop_to, pad_to_divisor, round_disp_range
 from rsadapt.nn.keras import KerasGroup
-from rsadapt.nn.tf_ops import resize_bilinear, upsample_nearest
+from rsadapt.nn.tf_ops import add_upsampled_nearest, resize_bilinear
 from rsadapt.nn.volumes import difference_volume
 
 from . import CAPABILITIES
@@ -111,7 +111,7 @@ class DSMNet(nn.Module):
             f = feats["high"]
             volume = difference_volume(f[:b], f[b:], dmin // 4, dmax // 4)
             if low_volume is not None:
-                volume = volume + upsample_nearest(low_volume, 2)
+                volume = add_upsampled_nearest(volume, low_volume, 2)
             del low_volume
             coarse[4] = self.regress_high(self.agg_high(volume))
         multiscale = [ScalePrediction(crop_to(d * s, h, w, s), s, f"scale{s}") for s, d in

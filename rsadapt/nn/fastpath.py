@@ -21,6 +21,8 @@ runs, at inference, as one fused primitive on channels-last maps.
 """
 from __future__ import annotations
 
+import itertools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -117,6 +119,40 @@ def conv_transpose_pointwise(x, weight, bias, padding, output_padding, stride, d
         ACTS[act], scalars, "")
 
 
+def subpixel_applies(kernel, stride, dilation, groups) -> bool:
+    """Whether :func:`transpose_same_subpixel` computes this Keras-'same' transposed conv: no dilation or
+    groups, and per axis ``s ≤ k ≤ s + 1`` (so Keras' crop starts at 0 and leaves no gap), e.g. 3 / 2."""
+    return (groups == 1 and all(d == 1 for d in dilation)
+            and all(s <= k <= s + 1 for k, s in zip(kernel, stride)))
+
+
+def transpose_same_subpixel(x, weight, bias, kernel, stride, act: str | None = None, slope: float = 0.0):
+    """A Keras-'same' transposed 3D conv (``weight`` I×O×kD×kH×kW, bias, activation) as one ordinary oneDNN
+    conv per output phase, inference.
+
+    Output ``s·m + p`` along an axis sums ``x[m − j]·w[p + s·j]`` over the taps ``j`` with ``p + s·j < k``:
+    for each of the ``∏s`` phases that is a correlation of ``x`` with the taps in reverse order, padded
+    ``taps − 1`` in front, whose first ``n`` outputs are the phase's samples. The same products as the
+    transposed conv, without the zero-inserted input PyTorch's oneDNN deconvolution runs on 3D volumes
+    (5-10× slower on a 2-core CPU); the phases are written into one channels-last output."""
+    nd = len(kernel)
+    sizes = x.shape[2:]
+    out = torch.empty((x.shape[0], weight.shape[1], *[n * s for n, s in zip(sizes, stride)]), dtype=x.dtype,
+                      device=x.device, memory_format=torch.channels_last_3d if nd == 3 else torch.channels_last)
+    x = channels_last(x)
+    phases = [[(p, list(range(p, k, s))[::-1]) for p in range(s)] for k, s in zip(kernel, stride)]
+    for combo in itertools.product(*phases):
+        w = weight
+        for axis, (_, taps) in enumerate(combo):
+            w = w.index_select(2 + axis, torch.tensor(taps, device=weight.device))
+        padding = [len(taps) - 1 for _, taps in combo]
+        part = conv_pointwise(x, w.transpose(0, 1), bias, padding, [1] * nd, [1] * nd, 1, act, slope)
+        crop = (slice(None), slice(None)) + tuple(slice(0, n) for n in sizes)
+        where = (slice(None), slice(None)) + tuple(slice(p, None, s) for (p, _), s in zip(combo, stride))
+        out[where] = part[crop]
+    return out
+
+
 def mkldnn_conv(x, weight, bias, padding, stride, dilation, groups) -> torch.Tensor:
     """oneDNN conv that autograd can differentiate (channels-last in, channels-last out)."""
     return torch.ops.aten.mkldnn_convolution(channels_last(x), channels_last(weight), bias, list(padding),
@@ -130,7 +166,10 @@ def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act
     if isinstance(conv, nn.ConvTranspose3d):
         if add is not None:
             raise ValueError("fused_conv: no residual for a transposed conv")
-        if isinstance(conv, ConvTranspose3dSame):  # the full output, then Keras' crop (the act commutes)
+        if isinstance(conv, ConvTranspose3dSame):
+            if subpixel_applies(conv.kernel_size, conv.stride, conv.dilation, conv.groups):
+                return transpose_same_subpixel(x, weight, bias, conv.kernel_size, conv.stride, act, slope)
+            # the full output, then Keras' crop (the act commutes)
             full = conv_transpose_pointwise(x, weight, bias, [0, 0, 0], [0, 0, 0], conv.stride, conv.dilation,
                                             conv.groups, act, slope)
             return _transpose_same(full, x, conv.kernel_size, conv.stride)
@@ -149,7 +188,21 @@ def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act
             out = conv_add(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups)
             return F.leaky_relu_(out, slope) if act == "leaky" else out
         return conv_add(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
+    if (weight.dim() == 5 and conv.kernel_size[0] == 1 and conv.stride[0] == 1 and padding[0] == 0
+            and conv.groups == 1):
+        return _planes_conv(x, weight, bias, padding, conv.stride, conv.dilation, act, slope)
     return conv_pointwise(x, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
+
+
+def _planes_conv(x, weight, bias, padding, stride, dilation, act, slope) -> torch.Tensor:
+    """A ``(1, kH, kW)`` 3D conv as a 2D one over the B·D planes of a channels-last volume (the same
+    memory seen as B·D×C×H×W channels-last: no copy), which oneDNN runs 10-30 % faster on a 2-core CPU."""
+    x = channels_last(x)
+    b, c, d, h, w = x.shape
+    planes = x.permute(0, 2, 3, 4, 1).reshape(b * d, h, w, c).permute(0, 3, 1, 2)
+    out = conv_pointwise(planes, weight.squeeze(2), bias, padding[1:], stride[1:], dilation[1:], 1, act, slope)
+    o, ho, wo = out.shape[1:]
+    return channels_last(out).permute(0, 2, 3, 1).reshape(b, d, ho, wo, o).permute(0, 4, 1, 2, 3)
 
 
 class ConvBnAct(nn.Sequential):

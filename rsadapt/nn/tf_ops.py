@@ -16,6 +16,7 @@ The modules keep PyTorch's parameter names (``weight``, ``bias``), so their stat
 """
 from __future__ import annotations
 
+import itertools
 import math
 
 import torch
@@ -134,4 +135,15 @@ def upsample_nearest(x: torch.Tensor, factor: int | tuple[int, ...]) -> torch.Te
     for axis, f in enumerate(factors):
         if f != 1:
             x = x.repeat_interleave(f, dim=2 + axis)
+    return x
+
+
+def add_upsampled_nearest(x: torch.Tensor, low: torch.Tensor, factor: int) -> torch.Tensor:
+    """``x + upsample_nearest(low, factor)``. With autograd off, ``x`` (which the caller owns) takes the sum
+    in place, one strided add per phase of the repetition, without the repeated copy of ``low``."""
+    if torch.is_grad_enabled():
+        return x + upsample_nearest(low, factor)
+    nd = x.dim() - 2
+    for phase in itertools.product(range(factor), repeat=nd):
+        x[(slice(None), slice(None)) + tuple(slice(p, None, factor) for p in phase)] += low
     return x

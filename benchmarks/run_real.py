@@ -2,7 +2,7 @@
 
     python benchmarks/run_real.py --name NAME --pairs us3d:../shared/data/us3d-unlabelled/jax?gt=0 \
         --manner unsupervised|teacher [--teacher dsmnet.us3d] [--student hmsmnet_lite.synth] \
-        [--steps 1200] [--eval-every 100] [--patience 3]
+        [--steps 1200] [--eval-every 100] [--patience 3] [--loss '{"gradient": 1.0}']
 
 - ``unsupervised``: the student (synthetic-pretrained by default, as the study starts) is trained with
   the unsupervised multi-scale photometric loss on the real pairs themselves, early-stopped by their
@@ -55,6 +55,7 @@ def config_for(args, sources: Path | None) -> dict:
         "epochs": epochs, "steps_per_epoch": args.eval_every, "max_steps": args.steps, "seed": args.seed,
         "early_stop": {"criterion": "consistency", "patience": args.patience, "eval_at_start": True},
         "log": {"quiet": True},
+        **({"loss": json.loads(args.loss)} if args.loss and args.manner == "unsupervised" else {}),
     }
 
 
@@ -95,6 +96,8 @@ def main() -> None:
     ap.add_argument("--real", type=float, default=0.5)
     ap.add_argument("--max-disp", type=float, default=40)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--loss", default="", help='unsupervised loss options as JSON, e.g. \'{"gradient": 1.0}\' '
+                    '(rsadapt.losses.unsupervised; the ablation of its robust terms)')
     args = ap.parse_args()
     os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     base = REAL_DIR / args.name

@@ -15,7 +15,7 @@ from rsadapt.errors import RsadaptError
 from rsadapt.losses import (build_loss, consistency_error, dataset_consistency_error, occlusion_mask,
                             warp_left_to_right, warp_right_to_left)
 from rsadapt.losses.attention import pam_cycle, pam_photometric, pam_smoothness
-from rsadapt.losses.photometric import census_distance, unit_scale
+from rsadapt.losses.photometric import census_distance, gradient_distance, shift_rows, unit_scale
 from rsadapt.types import ScalePrediction, StereoOutput
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
@@ -67,9 +67,9 @@ class DisparityField(nn.Module):
         return self._output(self.right_field)
 
 
-def _optimise_field(left, right, steps=80):
+def _optimise_field(left, right, steps=80, **cfg):
     field = DisparityField(*left.shape[-2:])
-    loss = build_loss("unsupervised")
+    loss = build_loss("unsupervised", **cfg)
     opt = torch.optim.Adam(field.parameters(), lr=0.1)
     for _ in range(steps):
         opt.zero_grad()
@@ -99,6 +99,45 @@ def test_unsupervised_loss_converges_under_gain_and_gamma_change():
     right = 255 * 1.2 * (right / 255).clamp(0, 1) ** 1.2  # 20% gain, gamma 1.2 on one view
     epe = (_optimise_field(left, right) - d_left)[0, 0][_textured(left)].abs().mean()
     assert epe < 0.5
+
+
+def test_vertical_candidates_recover_the_field_of_a_misregistered_pair():
+    """A real crop whose right view also sits 2 rows lower (the residual vertical offset of real epipolar
+    pairs): the per-pixel minimum over candidate alignments recovers the field, one alignment does not;
+    on a registered pair the same candidates cost accuracy (oriented texture: a row shift can stand in
+    for a disparity), which is why they are off by default."""
+    left = us3d_crop(h=72)
+    right, d_left, _ = synthetic_pair(left)
+    misregistered = shift_rows(right, 2.0)
+    inner = _textured(left)
+    inner[:4], inner[-4:] = False, False
+    candidates = [-2, -1, 0, 1, 2]
+    one = (_optimise_field(left, misregistered) - d_left)[0, 0][inner].abs().mean()
+    several = (_optimise_field(left, misregistered, vshifts=candidates) - d_left)[0, 0][inner].abs().mean()
+    registered = (_optimise_field(left, right) - d_left)[0, 0][inner].abs().mean()
+    registered_several = (_optimise_field(left, right, vshifts=candidates) - d_left)[0, 0][inner].abs().mean()
+    assert several < 0.4 < 1.5 < one
+    assert registered < 0.3 < registered_several
+
+
+def test_shift_rows_and_gradient_distance():
+    image = torch.arange(5.0).view(1, 1, 5, 1).repeat(1, 2, 1, 3)
+    assert torch.equal(shift_rows(image, 1.0)[0, 0, :, 0], torch.tensor([0.0, 0.0, 1.0, 2.0, 3.0]))
+    assert torch.equal(shift_rows(image, -2.0)[0, 0, :, 0], torch.tensor([2.0, 3.0, 4.0, 4.0, 4.0]))
+    assert torch.allclose(shift_rows(image, 0.5)[0, 0, 1:, 0], torch.tensor([0.5, 1.5, 2.5, 3.5]))
+    crop = us3d_crop() / 255
+    assert float(gradient_distance(crop, crop + 0.1).abs().max()) < 1e-6  # blind to a brightness offset
+    moved = torch.roll(crop, 2, dims=-1)
+    assert float(gradient_distance(crop, moved)[..., 4:-4].mean()) > 0.01
+
+
+@pytest.mark.parametrize("cfg,needle", [({"vshifts": []}, "vshifts"), ({"vshifts": [0, 40]}, "vshifts"),
+                                        ({"vshifts": "0"}, "vshifts"), ({"gradient": -1}, "gradient"),
+                                        ({"census": True}, "census")])
+def test_unsupervised_loss_refuses_bad_robust_options(cfg, needle):
+    with pytest.raises(RsadaptError, match=needle) as err:
+        build_loss("unsupervised", **cfg)
+    assert "\n" not in str(err.value)
 
 
 def test_census_stays_low_at_true_disparity_under_radiometric_change():

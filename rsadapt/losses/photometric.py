@@ -3,8 +3,12 @@
 - ``appearance``: α·(1 − SSIM)/2 + (1 − α)·|I − Ĩ| per pixel (3×3 SSIM, α = 0.85);
 - ``census_distance``: 7×7 soft census transform, soft Hamming distance, Charbonnier penalty — robust
   to gain/gamma changes between the views (only the *order* of intensities around a pixel matters);
-- ``edge_aware_smoothness``: |∂d|·exp(−γ|∂I|) in x and y.
-All return per-pixel maps (B×1×H×W) so the caller averages over its own mask.
+- ``gradient_distance``: |∂x I − ∂x Ĩ| + |∂y I − ∂y Ĩ| (band mean) — blind to a brightness offset
+  between the views (multi-date pairs: season, sun);
+- ``edge_aware_smoothness``: |∂d|·exp(−γ|∂I|) in x and y;
+- ``shift_rows``: an image moved vertically by a (fractional) number of rows, for the per-pixel
+  minimum over candidate vertical alignments of the unsupervised loss.
+All maps are per-pixel maps (B×1×H×W) so the caller averages over its own mask.
 """
 from __future__ import annotations
 
@@ -58,6 +62,29 @@ def census_distance(image: torch.Tensor, reconstructed: torch.Tensor, patch: int
     sq = (soft_census(image, patch) - soft_census(reconstructed, patch)) ** 2
     hamming = (sq / (0.1 + sq)).mean(dim=1, keepdim=True)
     return (hamming ** 2 + charbonnier_eps ** 2) ** charbonnier_q
+
+
+def gradient_distance(image: torch.Tensor, reconstructed: torch.Tensor) -> torch.Tensor:
+    """Per-pixel L1 distance of the x and y image gradients (forward differences, zero at the last
+    row/column), averaged over the bands."""
+    diff = image - reconstructed
+    gx = F.pad((diff[..., :, 1:] - diff[..., :, :-1]).abs(), (0, 1, 0, 0))
+    gy = F.pad((diff[..., 1:, :] - diff[..., :-1, :]).abs(), (0, 0, 0, 1))
+    return (gx + gy).mean(dim=1, keepdim=True)
+
+
+def shift_rows(image: torch.Tensor, rows: float) -> torch.Tensor:
+    """``out(y) = image(y − rows)``, linear between rows, edge rows repeated (``rows`` may be
+    fractional or negative; 0 returns ``image``)."""
+    if rows == 0:
+        return image
+    h = image.shape[-2]
+    ys = torch.arange(h, dtype=image.dtype, device=image.device) - rows
+    ys = ys.clamp(0, h - 1)
+    y0 = ys.floor().long().clamp(max=h - 1)
+    y1 = (y0 + 1).clamp(max=h - 1)
+    t = (ys - y0.to(ys.dtype)).view(-1, 1)
+    return image[..., y0, :] * (1 - t) + image[..., y1, :] * t
 
 
 def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, gamma: float = 1.0) -> torch.Tensor:

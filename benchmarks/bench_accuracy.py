@@ -196,6 +196,10 @@ def main() -> None:
             info = json.loads((final / "timing.json").read_text()) if (final / "timing.json").is_file() else {}
             how = info.get("manner", "?") + (f", teacher {info['teacher']}" if info.get("teacher") else "")
             where = str(info.get("pairs", "")).split("us3d-unlabelled/")[-1].split("?")[0] or "?"
+            recipe = final.parent / "recipe.json"
+            loss = json.loads(recipe.read_text()).get("loss") if recipe.is_file() else None
+            if loss is not None:  # the ablation runs of the unsupervised loss's robust terms
+                how += ", loss " + (json.dumps(loss) if loss else "defaults")
             label = f"{final.parent.name}: {info.get('student', '?')} on real {where} pairs ({how})"
             model = zoo.load_model(local_dir(final), pretrained=True).eval()
             cpu = f"{info['cpu_seconds']:.0f}" if "cpu_seconds" in info else "n/a"

@@ -428,6 +428,32 @@ def bench(args, name: str, left: Path, right: Path, tmp: Path) -> dict:
                 tf_info=tf_w.info, torch_info=torch_w.info, profile=table)
 
 
+def write_readme(rows, args, size, info_tf, info_torch) -> None:
+    """The table between ``<!-- bench_keras:start/end -->`` in README.md (the markers must be there)."""
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    start_mark, end_mark = "<!-- bench_keras:start -->", "<!-- bench_keras:end -->"
+    if start_mark not in text or end_mark not in text:
+        sys.exit(f"bench_keras: README.md has no {start_mark} … {end_mark} markers")
+    others = max(r["others"] for r in rows)
+    lines = [start_mark, "",
+             f"`python benchmarks/bench_keras.py --authors-code DIR --models {' '.join(args.models)} --runs {args.runs} "
+             f"--threads {args.threads} --readme` (`make bench-tf`): the authors' TensorFlow code and weights "
+             f"against rsadapt's ports of them, on the {size[0]}×{size[1]} tile {TILE}, {args.threads} threads, "
+             f"{args.runs} interleaved runs after a warm-up (median), TF {info_tf['tf']} ({args.tf_call}), "
+             f"torch {info_torch['torch']}; other processes kept ≤ {others:.1f} of {os.cpu_count()} cores busy:", "",
+             "| model | TF s | rsadapt s | speed-up (wall) | speed-up (CPU s) | TF peak MB | rsadapt peak MB "
+             r"| mean \|Δ\| px | max \|Δ\| px |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['model']} | {r['tf_s']:.2f} | {r['torch_s']:.2f} | {r['speedup']:.2f}× | "
+                     f"{r['cpu_speedup']:.2f}× | {r['tf_mb']:.0f} | {r['torch_mb']:.0f} | {r['mean']:.1e} | {r['max']:.1e} |")
+    lines += ["", end_mark]
+    start, end = text.index(start_mark), text.index(end_mark) + len(end_mark)
+    readme.write_text(text[:start] + "\n".join(lines) + text[end:])
+    print(f"bench_keras: wrote the table into {readme}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--authors-code", help="a checkout of github Sheng029/StereoMatchingRemoteSensing")
@@ -443,6 +469,7 @@ def main(argv=None) -> int:
                         help="first check the TF side against the golden outputs at 512²")
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="print the top N ops by self CPU time of one rsadapt forward")
+    parser.add_argument("--readme", action="store_true", help="write the table into README.md (bench_keras block)")
     parser.add_argument("--worker", choices=("tf", "torch"), help=argparse.SUPPRESS)
     parser.add_argument("--model", choices=list(MODELS), help=argparse.SUPPRESS)
     parser.add_argument("--left", help=argparse.SUPPRESS)
@@ -487,6 +514,8 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['model']:<12} {r['tf_s']:>7.2f} {r['torch_s']:>9.2f} {r['speedup']:>7.2f}× {r['tf_mb']:>10.0f} "
               f"{r['torch_mb']:>15.0f} {r['mean']:>9.1e} {r['p99']:>9.1e} {r['max']:>9.1e} {r['cpu_speedup']:>13.2f}×")
+    if args.readme:
+        write_readme(rows, args, size, info_tf, info_torch)
     for r in rows:
         if r["profile"]:
             print(f"\nrsadapt {r['model']} forward, top {args.profile} ops by self CPU time:\n{r['profile']}")

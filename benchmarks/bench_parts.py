@@ -9,7 +9,10 @@ autograd on, or PyTorch's conv for the heads), fed tensors that do not require g
   concatenation → row gathers and a group-mean matrix product, written channels-last;
 - CFNet upconv (nearest ×2 + 3×3 conv + BN + Mish) → four 2×2 phase kernels on the coarse map;
 - one-output 3D cost heads (HMSMNet regressions, CFNet classifiers) → per-plane 2D taps;
-- HMSMNet attention fusion → broadcast over 2×2×2 blocks, no upsampled volume.
+- HMSMNet attention fusion → broadcast over 2×2×2 blocks, no upsampled volume;
+- DSMNet (the Keras port, 1024² forward shapes): Keras-'same' stride-2 transposed 3D conv + BN + LeakyReLU
+  (oneDNN's deconvolution) → one oneDNN conv per output phase; its (1, 3, 3) 3D convs → 2D convs over the
+  volume's planes.
 
     python benchmarks/bench_parts.py --threads 2
 """
@@ -40,7 +43,8 @@ def main(argv=None) -> int:
     from rsadapt_cfnet.blocks import _upconv
     from rsadapt_hmsmnet.blocks import AttentionFusion, fused_conv
 
-    from rsadapt.nn import single_output_conv3d
+    from rsadapt.nn import fastpath, single_output_conv3d
+    from rsadapt.nn.tf_ops import Conv3dSame
 
     g = torch.Generator().manual_seed(0)
 
@@ -89,6 +93,30 @@ def main(argv=None) -> int:
         fine = rand(1, ch, 32, 128, 128, layout=torch.channels_last_3d)
         rows.append((f"HMSMNet attention fusion, {ch} ch, 1/4",
                      *both(lambda fusion=fusion, coarse=coarse, fine=fine: fusion(coarse, fine))))
+    for cin, cout, d, hw in ((64, 32, 8, 64), (32, 16, 16, 128)):  # DSMNet conv10 / conv12 at 1024²
+        weight = rand(cin, cout, 3, 3, 3)
+        bias = rand(cout)
+        x = rand(1, cin, d, hw, hw, layout=torch.channels_last_3d)
+
+        def deconv(x=x, weight=weight, bias=bias, d=d, hw=hw):
+            with torch.inference_mode():
+                full = fastpath.conv_transpose_pointwise(x, weight, bias, [0] * 3, [0] * 3, [2] * 3, [1] * 3, 1,
+                                                         "leaky", 0.3)
+                return full[:, :, :2 * d, :2 * hw, :2 * hw]
+
+        rows.append((f"DSMNet transposed conv {cin}→{cout}, {d}×{hw}²", deconv,
+                     fast(lambda x=x, weight=weight, bias=bias: fastpath.transpose_same_subpixel(
+                         x, weight, bias, (3, 3, 3), (2, 2, 2), "leaky", 0.3))))
+    for c, d, hw in ((16, 32, 256), (32, 16, 128)):  # DSMNet agg_high (1, 3, 3) convs at 1024²
+        conv = Conv3dSame(c, c, (1, 3, 3), bias=False)
+        weight = conv.weight.detach().contiguous(memory_format=torch.channels_last_3d)
+        bias = rand(c)
+        x = rand(1, c, d, hw, hw, layout=torch.channels_last_3d)
+        rows.append((f"DSMNet (1,3,3) conv, {c} ch, {d}×{hw}²",
+                     fast(lambda x=x, weight=weight, bias=bias: fastpath.conv_pointwise(
+                         x, weight, bias, [0, 1, 1], [1] * 3, [1] * 3, 1, "leaky", 0.3)),
+                     fast(lambda x=x, conv=conv, weight=weight, bias=bias: fastpath.fused_conv(
+                         x, conv, weight, bias, "leaky", 0.3))))
     print(f"CPU inference rewrites, {args.threads} thread(s), torch {torch.__version__}, best of {args.runs}")
     print(f"{'part':42s} {'replaced ms':>11s} {'now ms':>8s} {'speed-up':>9s} {'max |Δ|':>9s}")
     for name, before, after in rows:

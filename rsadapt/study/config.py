@@ -9,13 +9,17 @@ test sets; validated up front so a typo fails in a second, not after an hour of 
     {"grid": {"arch": ["hmsmnet_tiny"], "train_set": ["synth:…", "synth:…"], "manner": ["supervised", "unsupervised"]},
      "train": {"adapter": {"disp_range": [-16, 16], "normalization": "image"}, "epochs": 1}}
   ],
-  "test_sets": ["synth:…", {"name": "JAX", "spec": "us3d:…"}],
+  "test_sets": ["synth:…", {"name": "JAX", "spec": "us3d:…"}, {"name": "OMA", "spec": "us3d:…?gt=0", "labels": false}],
   "train_overrides": ["max_steps=2"],
   "domains": {"us3d:…": {"city": "JAX", "sensor": "WV3"}},
   "eval": {"max_samples": 4, "d1": "d1"},
   "predict": {"distance": true, "ce": true, "max_pairs": 4}
 }
 ```
+
+A test set without ground truth (``"labels": false``, or, without the key, a dataset whose
+``has_disparity`` is false: ``?gt=0``, a ``list:`` file without a disparity column, a folder without
+``disp/``) is not evaluated: it gets the models' CE (and the domain distance) only.
 """
 from __future__ import annotations
 
@@ -49,10 +53,14 @@ class StudyModel:
     label: str = ""  # the Model column: the entry's name, else the architecture
 
 
+TEST_KEYS = ("name", "spec", "labels")
+
+
 @dataclass
 class TestSet:
     name: str
     spec: str
+    labels: bool | None = None  # None: from the dataset (``has_disparity``), see :func:`dataset_has_labels`
 
 
 @dataclass
@@ -167,10 +175,13 @@ def parse_study(data: Any, where: str = "study") -> StudyConfig:
     for i, t in enumerate(tests_in):
         if isinstance(t, str):
             tests.append(TestSet(_label(t), t))
-        elif isinstance(t, dict) and set(t) <= {"name", "spec"} and isinstance(t.get("spec"), str):
-            tests.append(TestSet(str(t.get("name") or _label(t["spec"])), t["spec"]))
+        elif isinstance(t, dict) and set(t) <= set(TEST_KEYS) and isinstance(t.get("spec"), str):
+            labels = t.get("labels")
+            if labels is not None and not isinstance(labels, bool):
+                raise RsadaptError(f"{where}: test_sets[{i}].labels must be true or false, got {labels!r}")
+            tests.append(TestSet(str(t.get("name") or _label(t["spec"])), t["spec"], labels))
         else:
-            raise RsadaptError(f"{where}: test_sets[{i}] must be a spec string or {{\"name\", \"spec\"}}")
+            raise RsadaptError(f"{where}: test_sets[{i}] must be a spec string or {{\"name\", \"spec\"[, \"labels\"]}}")
     if len({t.name for t in tests}) != len(tests):
         raise RsadaptError(f"{where}: test set names must be distinct, got {[t.name for t in tests]}")
     overrides = data.get("train_overrides", [])
@@ -193,6 +204,35 @@ def parse_study(data: Any, where: str = "study") -> StudyConfig:
     predict = parse_predict(data.get("predict"), where)
     return StudyConfig(models, tests, overrides, domains, max_samples, d1_key, str(data.get("title", "Generalization study")),
                        predict)
+
+
+def dataset_has_labels(spec: str) -> bool:
+    """Whether the dataset ``spec`` opens to has ground truth: its ``has_disparity`` (False with ``?gt=0``, for a
+    ``list:`` file without a disparity column, a ``folder:`` without ``disp/``, US3D tiles without ``_DSP``);
+    a plugin dataset without the attribute is asked through its first sample (a ``"disp"`` key)."""
+    from ..api import load_dataset
+
+    dataset = load_dataset(spec)
+    has = getattr(dataset, "has_disparity", None)
+    if has is None:
+        has = len(dataset) > 0 and "disp" in dataset[0]
+    return bool(has)
+
+
+def resolve_labels(cfg: StudyConfig) -> None:
+    """Set every test set's ``labels`` (absent: from :func:`dataset_has_labels`). ``"labels": true`` on a set
+    without ground truth is an error, as is a set without labels when nothing label-free is measured; run
+    before any training or evaluation."""
+    for t in cfg.test_sets:
+        if t.labels is not False:
+            found = dataset_has_labels(t.spec)
+            if t.labels and not found:
+                raise RsadaptError(f"study: test set {t.name!r} says \"labels\": true, but {t.spec} has no ground "
+                                   f"truth (no disparity files, or gt=0); set \"labels\": false or drop the key")
+            t.labels = found
+        if not t.labels and not cfg.predict.enabled:
+            raise RsadaptError(f"study: test set {t.name!r} ({t.spec}) has no labels and \"predict\" is off: nothing "
+                               f"would be measured on it; enable predict.ce or remove the set")
 
 
 def load_study(path) -> StudyConfig:

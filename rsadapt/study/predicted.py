@@ -50,8 +50,9 @@ def parse_predict(value: Any, where: str) -> PredictConfig:
 
 
 def model_ce(get_model, spec: str, cache: Path, max_pairs: int) -> float:
-    """CE on the test set ``spec`` (first ``max_pairs`` pairs, whole images) of the model ``get_model()``
-    returns (called only when ``cache`` does not hold this spec and pair count), cached in ``cache``."""
+    """CE on the test set ``spec`` (first ``max_pairs`` pairs, whole images; :func:`rsadapt.recommend.model_scores`)
+    of the model ``get_model(bands, bit_depth)`` returns for the pairs' band count and bit depth (called only
+    when ``cache`` does not hold this spec and pair count), cached in ``cache``."""
     from ..errors import RsadaptError
     from ..jsonfile import read_json
     from ..utils import atomic_write_text
@@ -65,8 +66,11 @@ def model_ce(get_model, spec: str, cache: Path, max_pairs: int) -> float:
             return float(cached["ce"])
     from ..api import load_dataset
     from ..recommend import model_scores
+    from ..recommend.scores import target_pairs
 
-    ce = model_scores(get_model(), load_dataset(spec, gt=False), max_pairs=max_pairs, crop=None)["ce"]
+    dataset = load_dataset(spec, gt=False)
+    pairs = target_pairs(dataset, max_pairs=max_pairs, crop=None)
+    ce = model_scores(get_model(int(pairs[0][0].shape[0]), int(pairs[0][2])), dataset, pairs=pairs)["ce"]
     cache.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(cache, json.dumps({"spec": spec, "max_pairs": max_pairs, "ce": ce}))
     return ce
@@ -119,6 +123,8 @@ def predicted_table(cfg, results: dict, dist: dict, ce: dict) -> tuple[list[dict
         for n in names:
             rows.append({"model": n, "test": t.name, "distance": d[n], "ce": c[n], "epe": epe[n],
                          "distance_rank": rd.get(n), "ce_rank": rc.get(n), "epe_rank": re.get(n)})
+        if t.labels is False:  # no ground truth: nothing to agree with (its CE / distance are still in the rows)
+            continue
         entry = {}
         for key, pred in (("distance", d), ("ce", c)):
             both = [n for n in names if pred[n] is not None and epe[n] is not None
@@ -155,8 +161,30 @@ def markdown_predicted(cfg, rows: list[dict], agreement: dict[str, dict]) -> str
                       str(r["epe_rank"]) if r["epe_rank"] else "—"]
         lines.append("| " + " | ".join([(m.label or m.name).replace("|", "\\|"), *cells]) + " |")
     lines.append("")
-    for t in tests:
+    for t in cfg.test_sets:
+        if t.labels is False:
+            lines.append(f"- {t.name}: no ground truth, no EPE to compare with")
+            continue
         parts = [f"{key} vs EPE: Spearman {a['spearman']:.3f}, pairwise agreement {a['pairwise_agreement']:.3f} "
-                 f"({a['n']} models)" for key, a in agreement.get(t, {}).items()]
-        lines.append(f"- {t}: " + ("; ".join(parts) if parts else "fewer than two models with both numbers"))
+                 f"({a['n']} models)" for key, a in agreement.get(t.name, {}).items()]
+        lines.append(f"- {t.name}: " + ("; ".join(parts) if parts else "fewer than two models with both numbers"))
+    return "\n".join(lines) + "\n"
+
+
+def markdown_ce(cfg, rows: list[dict]) -> str:
+    """The CE table: one row per model, one column per test set (labelled or not), CE px (rank among the models
+    of the column); the label-free number every test set has."""
+    by = {(r["model"], r["test"]): r for r in rows}
+    head = ["Model"] + [f"{t.name.replace('|', '/')} CE px (rank)" for t in cfg.test_sets]
+    lines = ["## Consistency error per test set", "",
+             f"Left-right consistency error (CE, px; image mean over the first {cfg.predict.max_pairs} pairs, whole "
+             f"images; lower is better, rank among the models in parentheses): label-free, so measured on every "
+             f"test set, with or without ground truth.", "",
+             "| " + " | ".join(head) + " |", "|---|" + "---:|" * len(cfg.test_sets)]
+    for m in cfg.models:
+        cells = [_cell(by[(m.name, t.name)]["ce"], by[(m.name, t.name)]["ce_rank"], ".3f") for t in cfg.test_sets]
+        lines.append("| " + " | ".join([(m.label or m.name).replace("|", "\\|"), *cells]) + " |")
+    unlabelled = [t.name for t in cfg.test_sets if t.labels is False]
+    if unlabelled:
+        lines += ["", f"Without ground truth (CE only; their EPE / D1 cells above are —): {', '.join(unlabelled)}."]
     return "\n".join(lines) + "\n"

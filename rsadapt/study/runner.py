@@ -3,7 +3,8 @@ set (results cached per model and test set), write the tables and the scatter pl
 
 Layout of ``OUT``: ``runs/<config_hash>/`` (one training run each, ``final/`` is the model),
 ``evals/<model key>/<test>.json`` (and ``<test>.ce.json``: the CE of the predicted-vs-actual columns),
-``study.md``, ``study.csv``, ``study_scatter.png``, ``study.json``.
+``study.md``, ``study.csv``, ``study_scatter.png``, ``study.json``. A test set without ground truth is not
+evaluated (no ``<test>.json``): its CE is all it gets.
 """
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from typing import Any, Callable
 
 from ..errors import RsadaptError
 from ..model_name import local_dir
-from .config import StudyConfig, StudyModel, load_study, parse_study
-from .predicted import distances, markdown_predicted, model_ce, predicted_table
+from .config import StudyConfig, StudyModel, load_study, parse_study, resolve_labels
+from .predicted import distances, markdown_ce, markdown_predicted, model_ce, predicted_table
 from .tables import Row, build_table, csv_table, markdown_table, scatter_plot, scatter_points
 
 
@@ -71,11 +72,14 @@ def train_or_reuse(model: StudyModel, cfg: StudyConfig, runs_dir: Path, *, quiet
 
 
 def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *, quiet: bool) -> dict[str, dict]:
+    """Per test set name: the evaluation (labelled sets only) plus, with ``predict.ce``, the CE (every set)."""
     from ..evaluate import evaluate, json_ready
     from ..resolver import resolve_model
 
     out, todo = {}, []
     for t in cfg.test_sets:
+        if t.labels is False:  # no ground truth: no evaluation, the CE below is all it gets
+            continue
         cache = evals_dir / key / f"{_safe(t.name)}.json"
         if cache.is_file():
             cached = json.loads(cache.read_text())
@@ -94,16 +98,20 @@ def _eval_cached(model_spec: str, key: str, cfg: StudyConfig, evals_dir: Path, *
             cache.write_text(json.dumps({"spec": t.spec, "max_samples": cfg.max_samples, "result": entry}, indent=1))
             out[t.name] = entry
     if cfg.predict.ce:
-        loaded = [model]
+        loaded: dict[Any, Any] = {"native": model}
 
-        def get_model():  # loaded once, and only when some CE is not cached for these settings
-            if loaded[0] is None:
-                loaded[0] = resolve_model(model_spec)
-            return loaded[0]
+        def get_model(bands: int, bits: int):  # loaded once, and only when some CE is not cached for these settings
+            if loaded["native"] is None:
+                loaded["native"] = resolve_model(model_spec)
+            if bands == loaded["native"].in_chans:
+                return loaded["native"]
+            if (bands, bits) not in loaded:  # another band count (1-band 16-bit GF-7 pairs for a 3-band model):
+                loaded[(bands, bits)] = resolve_model(model_spec, in_chans=bands, bit_depth=bits)  # refit, as recommend
+            return loaded[(bands, bits)]
 
         for t in cfg.test_sets:
             cache = evals_dir / key / f"{_safe(t.name)}.ce.json"
-            out[t.name] = {**out[t.name], "ce": model_ce(get_model, t.spec, cache, cfg.predict.max_pairs)}
+            out[t.name] = {**out.get(t.name, {}), "ce": model_ce(get_model, t.spec, cache, cfg.predict.max_pairs)}
     return out
 
 
@@ -112,7 +120,8 @@ def write_outputs(cfg: StudyConfig, results: dict[tuple[str, str], dict], in_dom
     """Tables (Markdown, CSV), scatter plot and a JSON summary from results keyed by (model, test)."""
     rows = [Row(m.name, m.arch, m.train_set, m.manner, m.label) for m in cfg.models]
     tests = [t.name for t in cfg.test_sets]
-    table = build_table(rows, tests, results, in_domain, cfg.d1_key)
+    unlabelled = {t.name for t in cfg.test_sets if t.labels is False}
+    table = build_table(rows, tests, results, in_domain, cfg.d1_key, unlabelled=unlabelled)
     out_dir.mkdir(parents=True, exist_ok=True)
     markdown = markdown_table(rows, tests, table, title=cfg.title, d1_key=cfg.d1_key)
     csv_text = csv_table(rows, tests, table)
@@ -122,16 +131,24 @@ def write_outputs(cfg: StudyConfig, results: dict[tuple[str, str], dict], in_dom
         ce = {k: v["ce"] for k, v in results.items() if cfg.predict.ce and v.get("ce") is not None}
         predicted, agreement = predicted_table(cfg, results, dist, ce)
         markdown += "\n" + markdown_predicted(cfg, predicted, agreement)
+        if ce:  # the label-free number of every test set, labelled or not
+            markdown += "\n" + markdown_ce(cfg, predicted)
         csv_text = _csv_with_predicted(csv_text, cfg, predicted)
     (out_dir / "study.md").write_text(markdown)
     (out_dir / "study.csv").write_text(csv_text)
     points = scatter_points(rows, tests, table)
     plot = scatter_plot(points, out_dir / "study_scatter.png", title=cfg.title)
+    # the cells: EPE / D1 of the labelled sets (rank 1 / 2: best / second), CE of every set (rank among the models)
+    cells = [{"model": r, "test": t, "metric": k, "value": c.value, "in_domain": c.in_domain, "rank": c.rank}
+             for (r, t, k), c in table.items() if c.labelled]
+    cells += [{"model": p["model"], "test": p["test"], "metric": "ce", "value": p["ce"],
+               "in_domain": bool(in_domain.get((p["model"], p["test"]), False)), "rank": p["ce_rank"]}
+              for p in predicted if p["ce"] is not None]
     summary = {"title": cfg.title, "tests": {t.name: t.spec for t in cfg.test_sets},
+               "labels": {t.name: t.labels for t in cfg.test_sets},
                "models": [{"name": m.name, "arch": m.arch, "train_set": m.train_set, "manner": m.manner,
                            "model": m.model} for m in cfg.models],
-               "cells": [{"model": r, "test": t, "metric": k, "value": c.value, "in_domain": c.in_domain,
-                          "rank": c.rank} for (r, t, k), c in table.items()],
+               "cells": cells,
                "scatter": points, "predicted": predicted, "agreement": agreement, "files": {"markdown": str(out_dir / "study.md"), "csv": str(out_dir / "study.csv"),
                                             "scatter": str(plot) if plot else None}}
     from ..evaluate import json_ready
@@ -163,12 +180,15 @@ def run_study(config, out_dir, *, results: dict[tuple[str, str], dict] | None = 
               train_fn: Callable | None = None) -> dict[str, Any]:
     """Run a study (a config dict, a :class:`StudyConfig` or a JSON path) into ``out_dir``.
 
-    ``results`` (keyed by (model name, test name), each a dict with at least ``epe`` and ``d1``) and
-    ``in_domain`` replace training + evaluation and the domain lookup: tables from precomputed numbers.
+    ``results`` (keyed by (model name, test name), each a dict with at least ``epe`` and ``d1``, or ``ce`` alone
+    for a test set without labels) and ``in_domain`` replace training + evaluation and the domain lookup: tables
+    from precomputed numbers (a test set's ``labels`` is then what the config says, nothing is opened for it).
     """
     cfg = config if isinstance(config, StudyConfig) else (
         load_study(config) if isinstance(config, (str, Path)) else parse_study(config))
     out_dir = Path(out_dir)
+    if results is None:  # a "labels": true set without ground truth fails here, before anything runs
+        resolve_labels(cfg)
     if in_domain is None:
         in_domain = study_domains(cfg)
     if results is None:

@@ -3,6 +3,8 @@
 Per column the best (lowest) value is **bold** and the second best <u>underlined</u>, ranked over the
 cross-domain cells only; a cell whose train and test sets share a domain (same city and sensor) is
 *italic* with a † and takes no rank — a model tested on its own domain says nothing about generalisation.
+The EPE / D1 cells of a test set without ground truth are "—" (Markdown) / empty (CSV, marks ``unlabelled``),
+unranked; its CE is in the study's CE table (:func:`rsadapt.study.predicted.markdown_ce`).
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Collection
 
 from ..losses import LABEL_FREE_MANNERS
 
@@ -31,6 +34,7 @@ class Cell:
     value: float
     in_domain: bool = False
     rank: int | None = None  # 1 best, 2 second best, None otherwise
+    labelled: bool = True  # False: the test set has no ground truth (value nan, never ranked)
 
 
 def rank_cells(table: dict[tuple[str, str, str], Cell]) -> None:
@@ -38,7 +42,7 @@ def rank_cells(table: dict[tuple[str, str, str], Cell]) -> None:
     columns: dict[tuple[str, str], list[Cell]] = {}
     for (_, test, metric), cell in table.items():
         cell.rank = None
-        if not cell.in_domain and math.isfinite(cell.value):
+        if cell.labelled and not cell.in_domain and math.isfinite(cell.value):
             columns.setdefault((test, metric), []).append(cell)
     for cells in columns.values():
         values = sorted({c.value for c in cells})
@@ -50,16 +54,19 @@ def rank_cells(table: dict[tuple[str, str, str], Cell]) -> None:
 
 
 def build_table(rows: list[Row], tests: list[str], results: dict[tuple[str, str], dict],
-                in_domain: dict[tuple[str, str], bool], d1_key: str = "d1") -> dict[tuple[str, str, str], Cell]:
-    """Cells keyed by (row name, test name, "epe" | "d1") from eval results keyed by (row name, test name)."""
+                in_domain: dict[tuple[str, str], bool], d1_key: str = "d1",
+                unlabelled: Collection[str] = ()) -> dict[tuple[str, str, str], Cell]:
+    """Cells keyed by (row name, test name, "epe" | "d1") from eval results keyed by (row name, test name);
+    the cells of the ``unlabelled`` test sets are empty whatever the results say."""
     table = {}
     for row in rows:
         for test in tests:
-            res = results.get((row.name, test), {})
+            res = {} if test in unlabelled else results.get((row.name, test), {})
             for metric, key in (("epe", "epe"), ("d1", d1_key)):
                 value = res.get(key)
                 table[(row.name, test, metric)] = Cell(float("nan") if value is None else float(value),
-                                                       bool(in_domain.get((row.name, test), False)))
+                                                       bool(in_domain.get((row.name, test), False)),
+                                                       labelled=test not in unlabelled)
     rank_cells(table)
     return table
 
@@ -72,6 +79,8 @@ def _text(metric: str, value: float) -> str:
 
 def _md_cell(metric: str, cell: Cell) -> str:
     text = _text(metric, cell.value)
+    if not cell.labelled:
+        return text
     if cell.in_domain:
         return f"*{text}*†"
     if cell.rank == 1:
@@ -96,6 +105,9 @@ def markdown_table(rows: list[Row], tests: list[str], table, *, title: str = "",
     lines += ["", f"**Bold**: best, <u>underlined</u>: second best per column, over cross-domain cells. "
               f"*Italic*†: train and test share a domain (same city and sensor), left out of the ranking. "
               f"D1 = `{d1_key}` of rsadapt.metrics."]
+    unlabelled = [t for t in tests if rows and not table[(rows[0].name, t, "epe")].labelled]
+    if unlabelled:
+        lines[-1] += f" —: no ground truth ({', '.join(_escape(t) for t in unlabelled)}), not evaluated."
     return "\n".join(lines) + "\n"
 
 
@@ -113,7 +125,9 @@ def csv_table(rows: list[Row], tests: list[str], table) -> str:
                 values.append("" if not math.isfinite(cell.value) else repr(cell.value))
                 if cell.rank:
                     marks.append(f"{m}:{'best' if cell.rank == 1 else 'second'}")
-            if table[(row.name, t, "epe")].in_domain:
+            if not table[(row.name, t, "epe")].labelled:
+                marks = ["unlabelled"]
+            elif table[(row.name, t, "epe")].in_domain:
                 marks = ["in-domain"]
             values.append(";".join(marks))
         writer.writerow([row.name, row.train_set, row.manner, *values])
@@ -133,7 +147,7 @@ def scatter_points(rows: list[Row], tests: list[str], table) -> list[dict]:
         for t in tests:
             sup = table[(manners["supervised"].name, t, "epe")]
             uns = table[(manners["unsupervised"].name, t, "epe")]
-            if math.isfinite(sup.value) and math.isfinite(uns.value):
+            if sup.labelled and uns.labelled and math.isfinite(sup.value) and math.isfinite(uns.value):
                 points.append({"arch": arch, "train_set": train_set, "test": t, "supervised": sup.value,
                                "unsupervised": uns.value, "in_domain": sup.in_domain or uns.in_domain})
     return points

@@ -96,27 +96,27 @@ def main(argv=None) -> int:
     for cin, cout, d, hw in ((64, 32, 8, 64), (32, 16, 16, 128)):  # DSMNet conv10 / conv12 at 1024²
         weight = rand(cin, cout, 3, 3, 3)
         bias = rand(cout)
-        x = rand(1, cin, d, hw, hw, layout=torch.channels_last_3d)
+        vol = rand(1, cin, d, hw, hw, layout=torch.channels_last_3d)
 
-        def deconv(x=x, weight=weight, bias=bias, d=d, hw=hw):
+        def deconv(vol=vol, weight=weight, bias=bias, d=d, hw=hw):
             with torch.inference_mode():
-                full = fastpath.conv_transpose_pointwise(x, weight, bias, [0] * 3, [0] * 3, [2] * 3, [1] * 3, 1,
+                full = fastpath.conv_transpose_pointwise(vol, weight, bias, [0] * 3, [0] * 3, [2] * 3, [1] * 3, 1,
                                                          "leaky", 0.3)
                 return full[:, :, :2 * d, :2 * hw, :2 * hw]
 
         rows.append((f"DSMNet transposed conv {cin}→{cout}, {d}×{hw}²", deconv,
-                     fast(lambda x=x, weight=weight, bias=bias: fastpath.transpose_same_subpixel(
-                         x, weight, bias, (3, 3, 3), (2, 2, 2), "leaky", 0.3))))
+                     fast(lambda vol=vol, weight=weight, bias=bias: fastpath.transpose_same_subpixel(
+                         vol, weight, bias, (3, 3, 3), (2, 2, 2), "leaky", 0.3))))
     for c, d, hw in ((16, 32, 256), (32, 16, 128)):  # DSMNet agg_high (1, 3, 3) convs at 1024²
         conv = Conv3dSame(c, c, (1, 3, 3), bias=False)
         weight = conv.weight.detach().contiguous(memory_format=torch.channels_last_3d)
         bias = rand(c)
-        x = rand(1, c, d, hw, hw, layout=torch.channels_last_3d)
+        vol = rand(1, c, d, hw, hw, layout=torch.channels_last_3d)
         rows.append((f"DSMNet (1,3,3) conv, {c} ch, {d}×{hw}²",
-                     fast(lambda x=x, weight=weight, bias=bias: fastpath.conv_pointwise(
-                         x, weight, bias, [0, 1, 1], [1] * 3, [1] * 3, 1, "leaky", 0.3)),
-                     fast(lambda x=x, conv=conv, weight=weight, bias=bias: fastpath.fused_conv(
-                         x, conv, weight, bias, "leaky", 0.3))))
+                     fast(lambda vol=vol, weight=weight, bias=bias: fastpath.conv_pointwise(
+                         vol, weight, bias, [0, 1, 1], [1] * 3, [1] * 3, 1, "leaky", 0.3)),
+                     fast(lambda vol=vol, conv=conv, weight=weight, bias=bias: fastpath.fused_conv(
+                         vol, conv, weight, bias, "leaky", 0.3))))
     print(f"CPU inference rewrites, {args.threads} thread(s), torch {torch.__version__}, best of {args.runs}")
     print(f"{'part':42s} {'replaced ms':>11s} {'now ms':>8s} {'speed-up':>9s} {'max |Δ|':>9s}")
     for name, before, after in rows:

@@ -56,7 +56,7 @@ def main() -> int:
         print(f"{name:50s} {r['epe']:6.3f} {100 * r['d1_abs3']:6.2f}", flush=True)
     names = list(preds)
     for combo in ((names[0], names[2]), (names[1], names[2]), tuple(names)):
-        for how, fn in (("mean", np.mean), ("median", np.median)):
+        for how, fn in (("mean", np.mean), ("median", np.median))[: 2 if len(combo) > 2 else 1]:
             out = {t: fn([preds[n][t] for n in combo], axis=0) for t in adapted_dirs}
             r = B.score(out, tiles)["image_mean"]
             label = f"{how} of {' + '.join(n.split(' ')[0] + ('*' if 'adapted' in n else '') for n in combo)}"

@@ -8,7 +8,7 @@ L = Σ_s w_s · (λ_p L_ap + λ_census L_census + λ_sm L_sm) over every output 
   (black borders) are dropped too; the mask is detached;
 - L_census: 7×7 soft census distance under the same mask (robust to radiometric differences);
 - L_grad (``gradient``, off by default): L1 distance of the image gradients under the same mask, blind
-  to a brightness offset between the views;
+  to a brightness offset between the views (on real US3D pairs it did not help: docs/accuracy.md);
 - L_sm: edge-aware first-order smoothness of the disparity in pixels of that scale.
 
 ``vshifts`` (full-resolution rows, default ``[0]``): candidate vertical alignments of the other view.

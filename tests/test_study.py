@@ -24,8 +24,9 @@ def _config():
                           {"name": "B", "spec": "synth:cn-dense:1:9?size=64"}]}
 
 
-def _parse_markdown(text: str, table: int = 0) -> list[list[str]]:
-    """Body rows of the ``table``-th Markdown table (0: the main one, 1: predicted vs actual)."""
+def _parse_markdown(text: str, table: int = 0, header: bool = False) -> list[list[str]]:
+    """Body rows (with ``header``, the header row first) of the ``table``-th Markdown table (0: the main
+    one, 1: predicted vs actual, 2: CE per test set)."""
     blocks, current = [], []
     for line in text.splitlines() + [""]:
         if line.startswith("|"):
@@ -34,7 +35,7 @@ def _parse_markdown(text: str, table: int = 0) -> list[list[str]]:
             blocks.append(current)
             current = []
     rows = [line for line in blocks[table] if not line.startswith("|---")]
-    return [[c.strip() for c in line.strip("|").split("|")] for line in rows[1:]]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in (rows if header else rows[1:])]
 
 
 def test_tables_mark_best_second_and_in_domain_from_injected_results(tmp_path):

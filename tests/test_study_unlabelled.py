@@ -17,22 +17,11 @@ from rsadapt.cli.main import main
 from rsadapt.errors import RsadaptError
 from rsadapt.study import Cell, Row, build_table, parse_study, run_study, scatter_points
 from rsadapt.study.config import dataset_has_labels
+from test_study import _parse_markdown  # the Markdown table reader of the study tests
 
 ROOT = Path(__file__).resolve().parents[1]
 LABELLED = "synth:us-suburban:1:7?size=64"
 GF7_LIKE = "synth:us-suburban+gf7:1:7?size=64&gt=0"  # 1-band uint16 pairs, ground truth dropped
-
-
-def _parse_markdown(text: str, table: int) -> list[list[str]]:
-    blocks, current = [], []
-    for line in text.splitlines() + [""]:
-        if line.startswith("|"):
-            current.append(line)
-        elif current:
-            blocks.append(current)
-            current = []
-    rows = [line for line in blocks[table] if not line.startswith("|---")]
-    return [[c.strip() for c in line.strip("|").split("|")] for line in rows]
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +95,13 @@ def test_unlabelled_sets_get_ce_only_and_a_ranked_ce_table(setup, tmp_path):
         assert ce[(n, "G")] == pytest.approx(direct, rel=1e-6)
     text = (tmp_path / "study.md").read_text()
     # main table: EPE / D1 of L are numbers, those of U and G are "—" (in-domain or not: never marked)
-    main_rows = _parse_markdown(text, 0)
+    main_rows = _parse_markdown(text, 0, header=True)
     assert main_rows[0][3:] == ["L EPE (px)", "L D1 (%)", "U EPE (px)", "U D1 (%)", "G EPE (px)", "G D1 (%)"]
     for row, n in zip(main_rows[1:], names):
         assert row[0] == n and row[3].strip("*<u>/†") == f"{cells[(n, 'L', 'epe')]['value']:.3f}"
         assert row[5:] == ["—"] * 4
     # the CE table: one row per model, a column per set, CE (rank among the models in CE order)
-    ce_rows = _parse_markdown(text, 2)
+    ce_rows = _parse_markdown(text, 2, header=True)
     assert ce_rows[0] == ["Model", "L CE px (rank)", "U CE px (rank)", "G CE px (rank)"]
     for ti, t in enumerate("LUG"):
         order = sorted(names, key=lambda n: ce[(n, t)])
@@ -174,9 +163,9 @@ def test_tables_and_scatter_skip_unlabelled_sets_even_with_injected_numbers(tmp_
                        "predict": {"distance": False}})
     run_study(cfg, tmp_path, results={("sup", "L"): {"epe": 2.0, "d1": 0.2, "ce": 1.0},
                                       ("sup", "U"): {"epe": 9.0, "d1": 0.9, "ce": 3.0}}, in_domain={})
-    main_row = _parse_markdown((tmp_path / "study.md").read_text(), 0)[1]
+    main_row = _parse_markdown((tmp_path / "study.md").read_text(), 0, header=True)[1]
     assert main_row[3:] == ["**2.000**", "**20.00**", "—", "—"]
-    assert _parse_markdown((tmp_path / "study.md").read_text(), 2)[1] == ["sup", "1.000 (1)", "3.000 (1)"]
+    assert _parse_markdown((tmp_path / "study.md").read_text(), 2, header=True)[1] == ["sup", "1.000 (1)", "3.000 (1)"]
 
 
 def _bench_domains():

@@ -1,7 +1,7 @@
 """Train and adapt the leave-one-tile-out fold models that bench_accuracy.py scores.
 
     python benchmarks/run_loto.py --recipe zoo/recipes/hmsmnet_lite.us3d.json --tag hmsmnet_lite.us3d \
-        [--tiles T1,T2] [--stage train|adapt|all] [--parallel 2] [--adapt-from TAG] [--runs runs/loto]
+        [--tiles T1,T2] [--stage train|adapt|all] [--parallel 2] [--adapt-from TAG] [--init-from TAG] [--runs runs/loto]
 
 For each scored tile T:
 - ``train``: ``rsadapt train`` with the recipe, its ``realtex`` training and validation specs extended by
@@ -43,11 +43,13 @@ def list_file(data: Path, tile: str, folder: Path) -> Path:
     return path
 
 
-def train_command(recipe: Path, tile: str, run: Path) -> list[str]:
+def train_command(recipe: Path, tile: str, run: Path, init: Path | None = None) -> list[str]:
     cfg = json.loads(recipe.read_text())
     if (run / "checkpoints").is_dir() and any((run / "checkpoints").iterdir()):
         return RSADAPT + ["train", "--resume", "--out", str(run), "--quiet"]
     sets = [f'data.train="{cfg["data"]["train"]}&exclude={tile}"', f'data.val="{cfg["data"]["val"]}&exclude={tile}"']
+    if init is not None:  # go on from this fold's model (it never saw the tile either)
+        sets.append(f'model.arch="{init.resolve()}"')
     cmd = RSADAPT + ["train", "--config", str(recipe), "--out", str(run), "--quiet"]
     for s in sets:
         cmd += ["--set", s]
@@ -84,6 +86,8 @@ def main() -> None:
     ap.add_argument("--stage", choices=("train", "adapt", "all"), default="all")
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--adapt-from", help="adapt this zoo model instead of the fold model")
+    ap.add_argument("--init-from", help="train each fold on from the fold model of this LOTO tag (its CPU "
+                                        "seconds are added to the new fold's cost)")
     ap.add_argument("--adapt-args", default="", help="extra arguments for rsadapt adapt")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "loto")
     args = ap.parse_args()
@@ -111,9 +115,17 @@ def main() -> None:
         jobs = []
         for t in tiles:
             run = args.runs / args.tag / t
-            jobs.append((train_command(args.recipe, t, run), run.with_suffix(".log"),
-                         keep(run / "final", LOTO_DIR / args.tag / t / "zero_shot",
-                              {"recipe": str(args.recipe), "excluded_tile": t})))
+            extra = {"recipe": str(args.recipe), "excluded_tile": t}
+            init = None
+            if args.init_from:
+                init = LOTO_DIR / args.init_from / t / "zero_shot"
+                timing = init / "timing.json"
+                if not timing.is_file():
+                    sys.exit(f"run_loto: --init-from {args.init_from}: no fold model with timing.json at {init}")
+                extra.update(init_from=str(init.relative_to(ROOT)),
+                             prior_cpu_seconds=json.loads(timing.read_text())["cpu_seconds"])
+            jobs.append((train_command(args.recipe, t, run, init), run.with_suffix(".log"),
+                         keep(run / "final", LOTO_DIR / args.tag / t / "zero_shot", extra)))
         run_all(jobs, args.parallel)
     if args.stage in ("adapt", "all"):
         from rsadapt.model_name import local_dir

@@ -146,6 +146,26 @@ def test_realtex_bad_options_name_themselves(tmp_path, option, message):
         rsadapt.load_dataset(f"realtex:{folder}:4?{option}")
 
 
+def test_realtex_takes_texture_from_several_folders_joined_by_plus(tmp_path):
+    a = _image_folder(tmp_path / "a", n=2)
+    b = tmp_path / "b"
+    b.mkdir()
+    write_tiff(b / "other.tif", np.clip(_texture(96, 200, seed=7), 0, 255).astype(np.uint8))
+    ds = rsadapt.load_dataset(f"realtex:{a}+{b}:30:0?size=48&max_disp=8")
+    assert ds.source_ids() == ["scene0", "scene1", "other"]
+    used = {ds[i]["meta"]["id"].split("_")[1] for i in range(len(ds))}
+    assert used == {"scene0", "scene1", "other"}  # every folder's images are drawn
+    # one folder alone gives its own sources only
+    assert len(rsadapt.load_dataset(f"realtex:{b}:4:0?size=48").source_ids()) == 1
+    gray = tmp_path / "gray"
+    gray.mkdir()
+    write_tiff(gray / "one.tif", np.full((64, 64), 9, np.uint8))
+    with pytest.raises(RsadaptError, match="band count"):
+        rsadapt.load_dataset(f"realtex:{a}+{gray}:4:0?size=48")
+    with pytest.raises(RsadaptError, match="does not exist"):
+        rsadapt.load_dataset(f"realtex:{a}+{tmp_path / 'nope'}:4:0?size=48")
+
+
 def test_realtex_field_gt_needs_ground_truth(tmp_path):
     folder = _image_folder(tmp_path, n=1)
     with pytest.raises(RsadaptError, match="field=gt needs"):
@@ -181,6 +201,9 @@ def test_no_stored_fold_model_was_trained_on_its_scored_tile():
             assert spec.startswith("realtex:") and f"exclude={tile}" in spec, (card_file, spec)
         timing = json.loads((card_file.parent / "timing.json").read_text())
         assert timing["excluded_tile"] == tile
+        if "init_from" in timing:  # trained on from another fold model: the same tile's, itself checked here
+            assert Path(timing["init_from"]).parent.name == tile, (card_file, timing["init_from"])
+            assert timing["cpu_seconds"] > timing["prior_cpu_seconds"] > 0
     adapted = sorted(loto.glob("*/*/adapted/timing.json"))
     for t in adapted:
         assert json.loads(t.read_text())["adapted_on"] == t.parent.parent.name

@@ -1,4 +1,4 @@
-"""``realtex:PATH[:N][:seed]``: stereo pairs with real satellite texture and exact ground truth.
+"""``realtex:PATH[+PATH2…][:N][:seed]``: stereo pairs with real satellite texture and exact ground truth.
 
 Each sample takes a crop of a real image (either view of a US3D-layout pair, or any image under PATH),
 keeps it as the left view, and synthesises the right view by warping it with a signed disparity field:
@@ -418,7 +418,12 @@ def open_realtex(location: str, opts) -> RealTextureDataset:
     only, exclude = _tile_set(opts.pop("only")), _tile_set(opts.pop("exclude"))
     bands = opts.pop("bands")
     opts.pop("nodata")
-    sources = _load_sources(path, opts.spec, only=only, exclude=exclude, bands=bands, use_gt=use_gt)
+    sources = []
+    for one in path.split("+"):  # PATH1+PATH2: texture sources from several folders (e.g. labelled + unlabelled)
+        sources += _load_sources(one, opts.spec, only=only, exclude=exclude, bands=bands, use_gt=use_gt)
+    counts = {s.image.shape[2] for s in sources}
+    if len(counts) > 1:
+        raise RsadaptError(f"{opts.spec}: source images differ in band count {sorted(counts)}; select bands with ?bands=")
     if field == "gt" and not any(s.disp is not None for s in sources):
         raise RsadaptError(f"{opts.spec}: field=gt needs sources with ground truth (a US3D-layout folder, lidar=1)")
     return RealTextureDataset(sources, count, seed, size=size, spec=opts.spec, field=field, max_disp=max_disp,

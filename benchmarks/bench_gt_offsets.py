@@ -15,7 +15,8 @@ the rectification), not in a model: an image pair alone cannot tell it from a co
 It then prints, for the best model, the EPE / D1 as scored and what they would be with each tile's own
 median offset removed. That second figure reads the labels, so it is a diagnostic, never a result. It
 also reports the share of integer-valued labels (quantised labels cost a continuous prediction about
-0.25 px of EPE however good it is). One thread.
+0.25 px of EPE however good it is), and what label-free post-processing (medians, averaging in the
+left-right consistent right-view prediction, vertical-flip averaging) does to the best model. One thread.
 """
 from __future__ import annotations
 
@@ -100,7 +101,42 @@ def main() -> int:
         print(f"{t:18s} {a['epe']:7.3f} {100 * a['d1_abs3']:6.2f} {b['epe']:7.3f} {100 * b['d1_abs3']:6.2f}")
     m = np.mean(rows, axis=0)
     print(f"{'image mean':18s} {m[0]:7.3f} {100 * m[1]:6.2f} {m[2]:7.3f} {100 * m[3]:6.2f}")
+    if best in PUBLISHED:
+        post_processing(zoo.load_model(best).eval(), best, tiles)
     return 0
+
+
+def post_processing(model, name: str, tiles) -> None:
+    """Label-free post-processing of the best model's valign prediction: does any of it close the gap?"""
+    import cv2
+
+    from rsadapt.tta import align_right
+
+    def lr_average(dl, dr, threshold=1.0):
+        h, w = dl.shape
+        xs = (np.arange(w, dtype=np.float32)[None] - dl).astype(np.float32)
+        ys = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, 1)
+        back = cv2.remap(dr.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return np.where(np.abs(back - dl) < threshold, 0.5 * (dl + back), dl)
+
+    variants = {k: {} for k in ("as predicted", "3×3 median", "5×5 median", "+ LR-consistent right view", "+ vflip")}
+    for s in tiles:
+        t = s["meta"]["id"]
+        left = s["left"][None].float()
+        right, _ = align_right(model, left, s["right"][None].float(), int(s["meta"]["bit_depth"]))
+        with torch.inference_mode():
+            dl = model(left, right).disparity[0, 0].numpy()
+            dr = model.predict_right(left, right).disparity[0, 0].numpy()
+            dv = torch.flip(model(torch.flip(left, (-2,)), torch.flip(right, (-2,))).disparity, (-2,))[0, 0].numpy()
+        variants["as predicted"][t] = dl
+        variants["3×3 median"][t] = cv2.medianBlur(dl.astype(np.float32), 3)
+        variants["5×5 median"][t] = cv2.medianBlur(dl.astype(np.float32), 5)
+        variants["+ LR-consistent right view"][t] = lr_average(dl, dr)
+        variants["+ vflip"][t] = 0.5 * (dl + dv)
+    print(f"\n{name} + valign, label-free post-processing (image mean)")
+    for label, per_tile in variants.items():
+        r = B.score(per_tile, tiles)["image_mean"]
+        print(f"{label:30s} {r['epe']:7.3f} {100 * r['d1_abs3']:6.2f}")
 
 
 def _predict(model, s) -> np.ndarray:

@@ -109,3 +109,95 @@ def test_fused_3d_conv_equals_the_layers(kernel, stride):
     assert got.shape == ref.shape
     assert got.is_contiguous(memory_format=torch.channels_last_3d)
     assert float((got - ref).abs().max()) < 1e-4 * float(ref.abs().max())
+
+
+def test_conv_add_in_place_writes_into_the_residual_and_equals_the_fresh_one():
+    from rsadapt.nn import fastpath
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(1, 8, 12, 10, generator=gen).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(8, 8, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
+    b = torch.randn(8, generator=gen)
+    add = torch.randn(1, 8, 12, 10, generator=gen).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        ref = torch.nn.functional.conv2d(x, w, b, 1, 1) + add
+        fresh = fastpath.conv_add(x, add, w, b, [1, 1], [1, 1], [1, 1], 1)
+        target = add.clone()
+        got = fastpath.conv_add_(x, target, w, b, [1, 1], [1, 1], [1, 1], 1)
+        assert got.data_ptr() == target.data_ptr()  # no new buffer
+        assert torch.equal(got, fresh) and float((got - ref).abs().max()) < 1e-4
+        with pytest.raises(ValueError, match="channels-last"):
+            fastpath.conv_add_(x, add.contiguous(), w, b, [1, 1], [1, 1], [1, 1], 1)
+
+
+@pytest.mark.parametrize("dilation", [1, 4])
+def test_stereonet_block_reusing_buffers_equals_the_plain_block(dilation):
+    """StereoNet's residual blocks at inference: the output written into the input's buffer and the first
+    conv into a reused scratch map give exactly what fresh buffers give, and leave the train path alone."""
+    from rsadapt_stereonet.blocks import ResidualBlock, reusable_like
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    torch.manual_seed(0)
+    block = ResidualBlock(8, dilation)
+    for bn in (block.conv1[1], block.conv2[1]):
+        bn.running_mean.uniform_(-0.5, 0.5)
+        bn.running_var.uniform_(0.5, 2.0)
+    block.eval()
+    x = torch.randn(1, 8, 20, 24).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        plain = block(x.clone())
+        mine = x.clone()
+        scratch = reusable_like(mine)
+        scratch.fill_(7.0)  # whatever it held before is cleared
+        got = block(mine, consume=True, scratch=scratch)
+        assert got.data_ptr() == mine.data_ptr()
+        assert torch.equal(got, plain)
+    with torch.no_grad():
+        block.train()
+        assert reusable_like(x) is not None  # no_grad inference still may; train mode never writes in place
+    block.train()
+    y = x.clone().requires_grad_(True)
+    out = block(y, consume=True, scratch=torch.zeros_like(x))
+    assert out.data_ptr() != y.data_ptr()
+    out.sum().backward()
+    assert y.grad is not None
+
+
+@pytest.mark.parametrize("arch", ["dsmnet_tiny", "dsmnet"])
+def test_dsmnet_buffer_reuse_at_inference_equals_the_layer_by_layer_forward(arch, monkeypatch):
+    """With every map pooled (the size gate at 0), DSMNet's in-place inference (reused buffers, outputs
+    summed into consumed inputs) predicts what the plain autograd forward predicts, and leaves the
+    caller's tensors alone."""
+    import rsadapt
+    from rsadapt_dsmnet import blocks
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    torch.manual_seed(3)
+    model = rsadapt.create_model(arch).eval()
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_mean.uniform_(-0.3, 0.3)
+            m.running_var.uniform_(0.5, 1.5)
+    left, right = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    keep = left.clone(), right.clone()
+    ref = model(left, right).disparity.detach()  # autograd on: layer by layer, no pool
+    with torch.inference_mode():
+        fresh = model(left, right).disparity  # the fast path, fresh buffers (these maps are small)
+    monkeypatch.setattr(blocks.BufferPool, "MIN_BYTES", 0)
+    with torch.inference_mode():
+        got = model(left, right).disparity
+    assert torch.equal(left, keep[0]) and torch.equal(right, keep[1])
+    assert float((got - fresh).abs().max()) <= 1e-5  # summing into a zeroed buffer is exact
+    # against the layers, float reordering only (random weights make the cost volume's softmax touchy)
+    assert float((got - ref).abs().max()) < 1e-3 * float(ref.abs().max())
+    # the pooled blocks never write into the caller's map
+    res = blocks.res_blocks(8, 3).eval()
+    x = torch.rand(1, 8, 16, 16).contiguous(memory_format=torch.channels_last)
+    before = x.clone()
+    with torch.inference_mode():
+        res(x)
+    assert torch.equal(x, before)

@@ -88,13 +88,54 @@ class FactorizedConv3d(nn.Sequential):
     second with BN folded and the activation fused run as two oneDNN primitives on channels-last volumes
     (:mod:`rsadapt.nn.fastpath`), elsewhere the layers in turn."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, consume: bool = False, pool: "BufferPool | None" = None) -> torch.Tensor:
+        """``consume``: ``x`` is not needed afterwards, so at inference the output may take its buffer;
+        ``pool``: where the intermediate volume finds a buffer to reuse (see :class:`BufferPool`)."""
         conv_d, conv_hw, bn, act = self
         if bn.training or not onednn_inference(x):
             return act(bn(conv_hw(conv_d(x))))
         weight, bias = folded_cached(self, conv_hw.weight, bn, 0, memory_format=torch.channels_last_3d)
-        y = fused_conv(x, conv_d, conv_d.weight, None, None, 0.0)
-        return fused_conv(y, conv_hw, weight, bias, "leaky", float(act.negative_slope))
+        shape = (x.shape[0], conv_d.out_channels, *x.shape[2:])
+        mid = pool.zeros(shape, x) if pool is not None else None
+        y = fused_conv(x, conv_d, conv_d.weight, None, None, 0.0, add=mid, add_inplace=mid is not None)
+        into = None
+        if consume and pool is not None and tuple(x.shape) == (x.shape[0], conv_hw.out_channels, *x.shape[2:]) \
+                and pool.worth(x) and x.is_contiguous(memory_format=torch.channels_last_3d):
+            into = x.zero_()
+        return fused_conv(y, conv_hw, weight, bias, "leaky", float(act.negative_slope), add=into,
+                          add_inplace=into is not None)
+
+
+class BufferPool:
+    """Buffers reused across the layers of one inference call, for maps large enough that a fresh
+    allocation is a fresh ``mmap`` (glibc maps blocks above 32 MB anew each time): the OS faults in and
+    clears every page of every such map, on a 2-core CPU a quarter of DSMNet's forward. A layer takes a
+    zeroed buffer of the shape it needs and sums its output into it (oneDNN's in-place sum), which costs
+    one clearing pass instead of the page faults. Smaller maps are left to the allocator."""
+
+    MIN_BYTES = 32 * 2**20
+
+    def __init__(self) -> None:
+        self._free: dict[tuple, torch.Tensor] = {}
+
+    def worth(self, like: torch.Tensor) -> bool:
+        return like.numel() * like.element_size() >= self.MIN_BYTES
+
+    def zeros(self, shape, like: torch.Tensor) -> torch.Tensor | None:
+        """A zeroed channels-last buffer of ``shape`` (the same one each call for a shape), or None when
+        the map is small enough for the allocator."""
+        shape = tuple(shape)
+        numel = 1
+        for n in shape:
+            numel *= n
+        if numel * like.element_size() < self.MIN_BYTES:
+            return None
+        buf = self._free.get(shape)
+        if buf is None:
+            fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+            buf = self._free[shape] = torch.empty(shape, dtype=like.dtype, device=like.device).contiguous(
+                memory_format=fmt)
+        return buf.zero_()
 
 
 def factorized_conv3d(in_ch: int, out_ch: int) -> nn.Sequential:
@@ -112,16 +153,37 @@ class ResBlock(nn.Module):
         self.conv1 = conv_bn(channels, channels, 3, dilation=dilation, act="relu")
         self.conv2 = conv_bn(channels, channels, 3, dilation=dilation, act=None)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pool: "BufferPool | None" = None, consume: bool = False) -> torch.Tensor:
+        """At inference, ``pool``: the first conv's output goes to a reused buffer of the pool;
+        ``consume`` (with a pool): ``x`` is the caller's last use of its map, so the output is summed
+        into ``x``'s buffer."""
         if not self.conv2[1].training and onednn_inference(x):  # the sum and the ReLU fused into conv2
             conv, bn = self.conv2[0], self.conv2[1]
             weight, bias = folded_cached(self.conv2, conv.weight, bn, 0, memory_format=torch.channels_last)
-            return fused_conv(self.conv1(x), conv, weight, bias, "relu", 0.0, add=x)
+            mid = pool.zeros(x.shape, x) if pool is not None else None
+            inner = self.conv1(x, add=mid, add_inplace=True) if mid is not None else self.conv1(x)
+            return fused_conv(inner, conv, weight, bias, "relu", 0.0, add=x,
+                              add_inplace=consume and pool is not None and pool.worth(x))
         return torch.relu(self.conv2(self.conv1(x)) + x)
 
 
+class ResBlocks(nn.Sequential):
+    """Residual blocks in a row; at inference they share one :class:`BufferPool`, and each block after
+    the first writes into its input, the previous block's own map (state_dict keys as ``nn.Sequential``'s)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled():
+            for block in self:
+                x = block(x)
+            return x
+        pool = BufferPool()
+        for i, block in enumerate(self):  # the first block's input is the caller's: never written
+            x = block(x, pool=pool, consume=i > 0)
+        return x
+
+
 def res_blocks(channels: int, count: int) -> nn.Sequential:
-    return nn.Sequential(*[ResBlock(channels) for _ in range(count)])
+    return ResBlocks(*[ResBlock(channels) for _ in range(count)])
 
 
 class FeatureExtractor(nn.Module):
@@ -172,15 +234,21 @@ class FactorizedAggregation(nn.Module):
         self.conv14 = PlanarConv3d(f1, f1, 3, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x1 = self.conv3(self.conv2(self.conv1(x)))
-        x2 = self.conv6(self.conv5(self.conv4(x1)))
-        x3 = self.conv9(self.conv8(self.conv7(x2)))
         if torch.is_grad_enabled():
+            x1 = self.conv3(self.conv2(self.conv1(x)))
+            x2 = self.conv6(self.conv5(self.conv4(x1)))
+            x3 = self.conv9(self.conv8(self.conv7(x2)))
             x4 = self.conv11(self.conv10(x3) + x2)
             x5 = self.conv13(self.conv12(x4) + x1)
-        else:  # the skips summed in place: no third volume per level
-            x4 = self.conv11(self.conv10(x3).add_(x2))
-            x5 = self.conv13(self.conv12(x4).add_(x1))
+            return self.conv14(x5)
+        # inference: the skips summed in place (no third volume per level), and each factorized conv's
+        # intermediate and output volumes in reused buffers (BufferPool)
+        pool = BufferPool()
+        x1 = self.conv3(self.conv2(self.conv1(x), consume=True, pool=pool), consume=True, pool=pool)
+        x2 = self.conv6(self.conv5(self.conv4(x1), consume=True, pool=pool), consume=True, pool=pool)
+        x3 = self.conv9(self.conv8(self.conv7(x2), consume=True, pool=pool), consume=True, pool=pool)
+        x4 = self.conv11(self.conv10(x3).add_(x2), consume=True, pool=pool)
+        x5 = self.conv13(self.conv12(x4).add_(x1), consume=True, pool=pool)
         return self.conv14(x5)
 
 

@@ -34,6 +34,13 @@ def conv_same(conv: nn.Module, x: torch.Tensor, weight: torch.Tensor, bias: torc
     return op(pad_same(x, k, s, d), weight, bias, s, 0, d)
 
 
+def reusable_like(x: torch.Tensor) -> torch.Tensor | None:
+    """A scratch map for :meth:`ResidualBlock.forward` at oneDNN inference (channels-last), else None."""
+    if torch.is_grad_enabled() or not onednn_inference(x) or not x.is_contiguous(memory_format=torch.channels_last):
+        return None
+    return torch.empty_like(x, memory_format=torch.channels_last)
+
+
 class ConvBn(nn.Sequential):
     """``Conv(no bias) → BatchNorm → [+ residual] → activation`` (state_dict keys ``.0``, ``.1``);
     ``act`` is ``"relu"``, ``"leaky"`` or ``None``. In eval mode the BatchNorm is folded into the conv
@@ -43,7 +50,8 @@ class ConvBn(nn.Sequential):
         super().__init__(conv, batch_norm(channels, dims))
         self.act = act
 
-    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None, add_inplace: bool = False) -> torch.Tensor:
+        """``add_inplace``: at inference, the result may be written into ``add`` (the caller's last use)."""
         conv, bn = self[0], self[1]
         if self.training or not bn.track_running_stats:
             x = bn(conv(x))
@@ -53,7 +61,8 @@ class ConvBn(nn.Sequential):
         if onednn_inference(x):  # BN folded once (cached), the residual and the activation fused: one primitive
             fmt = torch.channels_last_3d if conv.weight.dim() == 5 else torch.channels_last
             weight, bias = folded_cached(self, conv.weight, bn, 0, memory_format=fmt)
-            return fused_conv(x, conv, weight, bias, self.act, LEAKY_SLOPE, add)
+            return fused_conv(x, conv, weight, bias, self.act, LEAKY_SLOPE, add,
+                              add_inplace=add_inplace and not torch.is_grad_enabled())
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         weight = conv.weight * scale.view(-1, *([1] * (conv.weight.dim() - 1)))
         x = conv_same(conv, x, weight, bn.bias - bn.running_mean * scale)
@@ -77,8 +86,16 @@ class ResidualBlock(nn.Module):
         self.conv1 = ConvBn(Conv2dSame(channels, channels, 3, dilation=dilation, bias=False), channels, "leaky")
         self.conv2 = ConvBn(Conv2dSame(channels, channels, 3, dilation=dilation, bias=False), channels, "leaky")
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv2(self.conv1(x), add=x)  # the residual is added before the second activation
+    def forward(self, x: torch.Tensor, consume: bool = False, scratch: torch.Tensor | None = None) -> torch.Tensor:
+        """``consume``: ``x`` is not needed after the block, so at inference its buffer takes the output;
+        ``scratch``: a channels-last map of ``x``'s shape that the first conv may write into (zeroed, then
+        summed into). Both spare fresh full-size buffers, whose pages the OS would fault in and clear on
+        every call: on a 2-core CPU that costs more than the zeroing."""
+        if scratch is not None and not torch.is_grad_enabled():
+            mid = self.conv1(x, add=scratch.zero_(), add_inplace=True)
+        else:
+            mid = self.conv1(x)
+        return self.conv2(mid, add=x, add_inplace=consume)  # the residual is added before the 2nd activation
 
 
 class FeatureExtractor(nn.Module):
@@ -94,8 +111,9 @@ class FeatureExtractor(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self.down:
             x = layer(x)
+        scratch = reusable_like(x)
         for block in self.res:
-            x = block(x)
+            x = block(x, consume=True, scratch=scratch)  # x is this tower's own map
         return self.head(x)
 
 
@@ -140,6 +158,7 @@ class Refinement(nn.Module):
         size = image.shape[-2:]
         disparity = resize_bilinear(coarse, size) * (size[0] / coarse.shape[-2])
         x = self.conv_in(torch.cat([disparity, image], dim=1))
+        scratch = reusable_like(x)
         for block in self.res:
-            x = block(x)
+            x = block(x, consume=True, scratch=scratch)
         return self.head(x) + disparity

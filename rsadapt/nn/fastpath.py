@@ -109,6 +109,19 @@ def conv_add(x, add, weight, bias, padding, stride, dilation, groups, act: str |
         list(dilation), groups, "add", None, None if act is None else ACTS[act], scalars, None if act is None else "")
 
 
+def conv_add_(x, add, weight, bias, padding, stride, dilation, groups, act: str | None = None,
+              slope: float = 0.0) -> torch.Tensor:
+    """:func:`conv_add` written into ``add`` itself (oneDNN's sum post-op accumulates into its
+    destination): no new output buffer, so no fresh pages to fault in. ``add`` must be channels-last,
+    contiguous in that format, and needed by nobody afterwards."""
+    if not add.is_contiguous(memory_format=torch.channels_last if add.dim() == 4 else torch.channels_last_3d):
+        raise ValueError("conv_add_: the residual must be channels-last")
+    scalars = [slope] if act == "leaky" else []
+    return torch.ops.mkldnn._convolution_pointwise_.binary(
+        add, channels_last(x), channels_last(weight), bias, list(padding), list(stride), list(dilation), groups,
+        "add", None, None if act is None else ACTS[act], scalars, None if act is None else "")
+
+
 def conv_transpose_pointwise(x, weight, bias, padding, output_padding, stride, dilation, groups,
                              act: str | None = None, slope: float = 0.0) -> torch.Tensor:
     """oneDNN transposed conv + activation on channels-last maps, inference (PyTorch's own CPU kernel for
@@ -160,9 +173,10 @@ def mkldnn_conv(x, weight, bias, padding, stride, dilation, groups) -> torch.Ten
 
 
 def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act: str | None, slope: float,
-               add: torch.Tensor | None = None) -> torch.Tensor:
+               add: torch.Tensor | None = None, add_inplace: bool = False) -> torch.Tensor:
     """``conv`` (plain, Keras-'same' or transposed, 2D / 3D) with ``weight`` / ``bias`` (BN folded in),
-    + optional residual ``add`` + activation, as one oneDNN primitive; the output stays channels-last."""
+    + optional residual ``add`` + activation, as one oneDNN primitive; the output stays channels-last.
+    ``add_inplace``: write the result into ``add`` (a channels-last residual nobody needs afterwards)."""
     if isinstance(conv, nn.ConvTranspose3d):
         if add is not None:
             raise ValueError("fused_conv: no residual for a transposed conv")
@@ -183,23 +197,40 @@ def fused_conv(x: torch.Tensor, conv: nn.Module, weight: torch.Tensor, bias, act
             x, padding = pad_same(x, conv.kernel_size, conv.stride, conv.dilation), [0] * len(conv.kernel_size)
     else:
         padding = list(conv.padding)
+    planar = (weight.dim() == 5 and conv.kernel_size[0] == 1 and conv.stride[0] == 1 and padding[0] == 0
+              and conv.groups == 1)
     if add is not None:
+        fmt = torch.channels_last if add.dim() == 4 else torch.channels_last_3d
+        inplace = add_inplace and add.is_contiguous(memory_format=fmt)
+        if inplace and planar:
+            return _planes_conv(x, weight, bias, padding, conv.stride, conv.dilation, act, slope, into=add)
+        op = conv_add_ if inplace else conv_add
         if act not in (None, "relu"):  # oneDNN fuses only a ReLU after the sum: the other activation in place
-            out = conv_add(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups)
+            out = op(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups)
             return F.leaky_relu_(out, slope) if act == "leaky" else out
-        return conv_add(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
-    if (weight.dim() == 5 and conv.kernel_size[0] == 1 and conv.stride[0] == 1 and padding[0] == 0
-            and conv.groups == 1):
+        return op(x, add, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
+    if planar:
         return _planes_conv(x, weight, bias, padding, conv.stride, conv.dilation, act, slope)
     return conv_pointwise(x, weight, bias, padding, conv.stride, conv.dilation, conv.groups, act, slope)
 
 
-def _planes_conv(x, weight, bias, padding, stride, dilation, act, slope) -> torch.Tensor:
+def _as_planes(v: torch.Tensor) -> torch.Tensor:
+    """A channels-last B×C×D×H×W volume seen as its B·D planes, B·D×C×H×W channels-last (no copy)."""
+    b, c, d, h, w = v.shape
+    return v.permute(0, 2, 3, 4, 1).reshape(b * d, h, w, c).permute(0, 3, 1, 2)
+
+
+def _planes_conv(x, weight, bias, padding, stride, dilation, act, slope, into=None) -> torch.Tensor:
     """A ``(1, kH, kW)`` 3D conv as a 2D one over the B·D planes of a channels-last volume (the same
-    memory seen as B·D×C×H×W channels-last: no copy), which oneDNN runs 10-30 % faster on a 2-core CPU."""
+    memory seen as B·D×C×H×W channels-last: no copy), which oneDNN runs 10-30 % faster on a 2-core CPU.
+    ``into``: a channels-last volume of the output's shape the result is summed into, in place."""
     x = channels_last(x)
     b, c, d, h, w = x.shape
-    planes = x.permute(0, 2, 3, 4, 1).reshape(b * d, h, w, c).permute(0, 3, 1, 2)
+    planes = _as_planes(x)
+    if into is not None:
+        conv_add_(planes, _as_planes(into), weight.squeeze(2), bias, padding[1:], stride[1:], dilation[1:], 1,
+                  act if act in (None, "relu") else None, slope)
+        return F.leaky_relu_(into, slope) if act == "leaky" else into
     out = conv_pointwise(planes, weight.squeeze(2), bias, padding[1:], stride[1:], dilation[1:], 1, act, slope)
     o, ho, wo = out.shape[1:]
     return channels_last(out).permute(0, 2, 3, 1).reshape(b, d, ho, wo, o).permute(0, 4, 1, 2, 3)
@@ -210,7 +241,8 @@ class ConvBnAct(nn.Sequential):
     oneDNN primitive: BN folded into the conv, a residual ``add`` (summed before the activation) and the
     activation fused; elsewhere (training, autograd, other devices, the policy off) the layers in turn."""
 
-    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, add: torch.Tensor | None = None, add_inplace: bool = False) -> torch.Tensor:
+        """``add_inplace``: at inference the result may be written into ``add`` (the caller's last use)."""
         conv, bn = self[0], self[1]
         if bn.training or not onednn_inference(x) or conv.padding_mode != "zeros":
             out = bn(conv(x))
@@ -231,4 +263,4 @@ class ConvBnAct(nn.Sequential):
         if out_dim == 0:
             fmt = torch.channels_last_3d if conv.weight.dim() == 5 else torch.channels_last
         weight, bias = folded_cached(self, conv.weight, bn, out_dim, memory_format=fmt)
-        return fused_conv(x, conv, weight, bias, act, slope, add)
+        return fused_conv(x, conv, weight, bias, act, slope, add, add_inplace=add_inplace)

@@ -12,7 +12,10 @@ autograd on, or PyTorch's conv for the heads), fed tensors that do not require g
 - HMSMNet attention fusion → broadcast over 2×2×2 blocks, no upsampled volume;
 - DSMNet (the Keras port, 1024² forward shapes): Keras-'same' stride-2 transposed 3D conv + BN + LeakyReLU
   (oneDNN's deconvolution) → one oneDNN conv per output phase; its (1, 3, 3) 3D convs → 2D convs over the
-  volume's planes.
+  volume's planes;
+- StereoNet's full-resolution residual block and DSMNet's factorized 3D conv at inference: fresh output
+  maps (each above glibc's 32 MB mmap limit, so its pages are faulted in and cleared every call) →
+  outputs summed into the consumed input and a reused zeroed buffer (oneDNN's in-place sum).
 
     python benchmarks/bench_parts.py --threads 2
 """
@@ -117,6 +120,22 @@ def main(argv=None) -> int:
                          vol, weight, bias, [0, 1, 1], [1] * 3, [1] * 3, 1, "leaky", 0.3)),
                      fast(lambda vol=vol, conv=conv, weight=weight, bias=bias: fastpath.fused_conv(
                          vol, conv, weight, bias, "leaky", 0.3))))
+    # Buffers reused instead of fresh maps (> 32 MB: glibc mmaps each anew and the OS faults in its pages)
+    from rsadapt_dsmnet.blocks import BufferPool, factorized_conv3d
+    from rsadapt_stereonet.blocks import ResidualBlock
+
+    block = ResidualBlock(32, 1).eval()
+    fmap = rand(1, 32, 1024, 1024, layout=torch.channels_last)
+    buf, scratch = torch.empty_like(fmap), torch.empty_like(fmap)
+    rows.append(("StereoNet residual block, 32 ch, 1024²",
+                 fast(lambda: block(buf.copy_(fmap))),
+                 fast(lambda: block(buf.copy_(fmap), consume=True, scratch=scratch))))
+    fconv = factorized_conv3d(16, 16).eval()
+    vol = rand(1, 16, 32, 256, 256, layout=torch.channels_last_3d)
+    vbuf, pool = torch.empty_like(vol), BufferPool()
+    rows.append(("DSMNet factorized conv, 16 ch, 32×256²",
+                 fast(lambda: fconv(vbuf.copy_(vol))),
+                 fast(lambda: fconv(vbuf.copy_(vol), consume=True, pool=pool))))
     print(f"CPU inference rewrites, {args.threads} thread(s), torch {torch.__version__}, best of {args.runs}")
     print(f"{'part':42s} {'replaced ms':>11s} {'now ms':>8s} {'speed-up':>9s} {'max |Δ|':>9s}")
     for name, before, after in rows:

@@ -246,6 +246,9 @@ def main() -> None:
                              cpu_txt if not steps else ""))
                 card_rows.setdefault(tag, {})[stage + ("+" + "+".join(steps) if steps else "")] = rows[-1][1]
 
+    if args.real != "only" and args.published != "only":
+        rows += extra_loto_rows(tiles, args, log)
+
     print(f"US3D JAX tiles: {len(tiles)} from {args.data}; leave-one-tile-out; threads={args.threads}")
     print(f"{'method':<62} {'EPE':>6} {'D1%':>6} {'bad1%':>6} | {'EPE':>6} {'D1%':>6} {'bad1%':>6} | train CPU s")
     print(f"{'':<62} {'image-mean':^20} | {'pixel-weighted':^20} |")
@@ -262,6 +265,33 @@ def main() -> None:
         update_cards(card_rows)
     if args.json:
         Path(args.json).write_text(json.dumps({n: r for n, r, _ in rows}, indent=1, default=float))
+
+
+def extra_loto_rows(tiles, args, log) -> list:
+    """LOTO fold models stored under a name that is no zoo tag (a recipe tried without shipping it, e.g.
+    ``run_loto.py --init-from``): scored like the zoo's, zero-shot and +valign, with their cost."""
+    from rsadapt.zoo_sources import SOURCES
+
+    known = set(zoo.list_tags()) | set(SOURCES)
+    rows = []
+    for folder in sorted(p for p in LOTO_DIR.iterdir() if p.is_dir()) if LOTO_DIR.is_dir() else []:
+        name = folder.name
+        if name in known or not fnmatch.fnmatchcase(name, args.models):
+            continue
+        folds = fold_models(name, tiles, "zero_shot")
+        if folds is None:
+            continue
+        cpu = [timing(f) for f in folds.values()]
+        cpu_txt = f"{np.mean(cpu):.0f}/fold" if all(c is not None for c in cpu) else "n/a"
+        models = {tid: zoo.load_model(f, pretrained=True).eval() for tid, f in folds.items()}
+        for steps in [(), ("valign",)]:
+            log(f"  {name} zero_shot {'+'.join(steps) or 'plain'}")
+            preds = {}
+            for tid, model in models.items():
+                preds.update(predict_tiles(model, tiles, only={tid}, tta=steps))
+            rows.append((f"{name} LOTO zero-shot" + (f" +{'+'.join(steps)}" if steps else ""), score(preds, tiles),
+                         cpu_txt if not steps else ""))
+    return rows
 
 
 def per_tile_lines(rows, markdown: bool) -> list[str]:

@@ -226,3 +226,38 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
                 break
             h.update(block)
     return h.hexdigest()
+
+
+KEEP_MEMORY_ENV = "RSADAPT_KEEP_MEMORY"
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # glibc's mallopt parameters (malloc.h)
+
+
+def keep_memory_requested() -> bool:
+    """Whether ``$RSADAPT_KEEP_MEMORY`` asks for :func:`keep_freed_memory` (1/0, true/false, yes/no)."""
+    text = os.environ.get(KEEP_MEMORY_ENV, "").strip().lower()
+    if text in ("", "0", "false", "no", "off"):
+        return False
+    if text in ("1", "true", "yes", "on"):
+        return True
+    raise RsadaptError(f"{KEEP_MEMORY_ENV}={text!r} must be 1/0, true/false, yes/no")
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc keep freed memory for reuse: no ``mmap`` for large blocks, no trimming, one arena.
+
+    By default glibc serves a block above 32 MB with a fresh ``mmap`` and unmaps it on free, so each
+    large feature map of a CPU forward costs page faults and the kernel's clearing of its pages: 20-50 %
+    of a 1024² forward on a 2-core CPU (``benchmarks/bench_alloc.py``). With this, freed blocks are
+    reused, at the price of the process keeping its peak resident (and some fragmentation: 10-60 % more
+    resident memory, measured). Process-wide and not undone; call it before the work.
+    Returns False (and changes nothing) where the C library is not glibc."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+        libc.gnu_get_libc_version  # noqa: B018 - glibc only
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_MAX, 0) and mallopt(_M_TRIM_THRESHOLD, 2**31 - 1) and mallopt(_M_ARENA_MAX, 1))

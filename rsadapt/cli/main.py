@@ -26,6 +26,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rsadapt", description="Satellite stereo matching: adapt networks, train, evaluate, predict.")
     parser.add_argument("--version", action="version", version=f"rsadapt {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--keep-memory", action="store_true",
+                        help="let the C allocator keep freed memory for reuse (glibc): CPU forwards of large "
+                             "tiles run 1.2-2x faster, the process keeps its peak memory (also "
+                             "$RSADAPT_KEEP_MEMORY=1)")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", parser_class=_Parser)
     for verb in VERB_MODULES:  # every listed verb is built in: one that fails to import is a bug, not a skip
         importlib.import_module(f"rsadapt.cli.cmd_{verb}").register(sub)
@@ -79,6 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        from ..utils import keep_freed_memory, keep_memory_requested
+
+        if (args.keep_memory or keep_memory_requested()) and not keep_freed_memory():
+            print("rsadapt: warning: --keep-memory: the C library is not glibc; the allocator is unchanged",
+                  file=sys.stderr)
         return int(args.func(args) or 0)
     except RsadaptError as exc:
         if debug:

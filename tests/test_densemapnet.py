@@ -152,3 +152,42 @@ def test_dropout_acts_in_training_only():
     net.eval()
     with torch.inference_mode():
         assert torch.equal(net(left, right).disparity, net(left, right).disparity)
+
+
+@pytest.mark.parametrize("pool, dilation, rows", [(8, 1, 64), (1, 2, 16), (1, 1, 24)])
+def test_conv_over_row_bands_equals_the_whole_conv(pool, dilation, rows):
+    """Bands of rows (the last one partial) with the conv's reach read from their neighbours and zero rows
+    past the image give the whole-image Keras-'same' conv, its max-pool and a per-pixel map before it."""
+    from rsadapt.nn.tf_ops import Conv2dSame
+    from rsadapt_densemapnet.model import conv_rows
+
+    torch.manual_seed(1)
+    conv = Conv2dSame(3, 5, 5, dilation=dilation)
+    x = torch.randn(2, 3, 88, 40)
+    pre = lambda t: torch.relu(t * 1.5 - 0.2)  # noqa: E731 - a per-pixel map (BN + ReLU)
+    with torch.no_grad():
+        ref = conv(pre(x))
+        if pool > 1:
+            ref = torch.nn.functional.max_pool2d(ref, pool)
+        got = conv_rows(x, conv, pool=pool, pre=pre, rows=rows)
+    assert got.shape == ref.shape
+    assert float((got - ref).abs().max()) < 1e-5
+    with pytest.raises(ValueError, match="stride-1"):
+        conv_rows(x, Conv2dSame(3, 5, 4), rows=rows)
+
+
+def test_inference_path_equals_the_layer_by_layer_forward():
+    """The inference forward (banded convs, one buffer for the concatenations, BN in place) predicts what
+    the layers in turn predict, at a size that is not a multiple of the band height."""
+    torch.manual_seed(2)
+    net = rsadapt.create_model("densemapnet").eval()
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 1.5)
+    left, right = torch.rand(1, 3, 100, 76) * 2 - 1, torch.rand(1, 3, 100, 76) * 2 - 1
+    ref = net(left, right).disparity.detach()  # autograd on: the layers in turn
+    with torch.inference_mode():
+        got = net(left, right).disparity
+    assert got.shape == ref.shape == (1, 1, 100, 76)
+    assert float((got - ref).abs().max()) < 1e-4 * max(1.0, float(ref.abs().max()))

@@ -85,6 +85,10 @@ class DenseMapNet(nn.Module):
         # x_right = x_left − d and right'(u) = right(u − c): the network sees d − c.
         right = shift_columns(right, -self.centre)
         left, right = pad_to_divisor(left, right, DIVISOR)
+        if not self.training and not torch.is_grad_enabled():
+            disp = self._infer(left, right)
+            disp = crop_to(disp, h, w) + float(self.centre)
+            return StereoOutput(disparity=disp, multiscale=[ScalePrediction(disp, 1, "disparity")])
         x = F.max_pool2d(self.left_features(left), POOL)
         skip = self.left_skip(left)
         x8 = F.relu(self.match_norm(F.max_pool2d(self.match(torch.cat([left, right], dim=1)), POOL)))
@@ -95,3 +99,67 @@ class DenseMapNet(nn.Module):
         disp = self.out(F.relu(self.out_norm(x)))
         disp = crop_to(disp, h, w) + float(self.centre)
         return StereoOutput(disparity=disp, multiscale=[ScalePrediction(disp, 1, "disparity")])
+
+    def _infer(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """The same network at inference, without its large fresh maps: the full-resolution convs that are
+        max-pooled at once run over bands of rows, and the two concatenations are one buffer the layers
+        write into. (glibc maps every block above 32 MB anew, and the OS faults in and clears its pages:
+        that was half of a 1024² forward on a 2-core CPU.)"""
+        x = conv_rows(left, self.left_features, pool=POOL)
+        skip = self.left_skip(left)
+        x8 = F.relu(self.match_norm(conv_rows(torch.cat([left, right], dim=1), self.match, pool=POOL)))
+        x = self.dense(x, self.correspondence(x8))
+        low = self.head(F.relu(self.head_norm(x)))
+        b, c, h8, w8 = low.shape
+        full = torch.empty(b, self.out_norm.num_features, h8 * POOL, w8 * POOL, dtype=low.dtype, device=low.device)
+        full[:, :c].view(b, c, h8, POOL, w8, POOL).copy_(low[:, :, :, None, :, None].expand(-1, -1, -1, POOL, -1, POOL))
+        full[:, c:c + 1].copy_(skip)
+        del skip
+        conv_rows(full[:, :c + 1], self.refine, pre=lambda t: F.relu_(_bn_eval(t, self.refine_norm)),
+                  out=full[:, c + 1:])
+        F.relu_(_bn_eval_(full, self.out_norm))
+        return self.out(full)
+
+
+def _bn_scale_shift(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return scale.view(1, -1, 1, 1), (bn.bias - bn.running_mean * scale).view(1, -1, 1, 1)
+
+
+def _bn_eval(x: torch.Tensor, bn: nn.BatchNorm2d) -> torch.Tensor:
+    """An eval-mode BatchNorm as its per-channel affine map (a new tensor)."""
+    scale, shift = _bn_scale_shift(bn)
+    return torch.addcmul(shift, x, scale)
+
+
+def _bn_eval_(x: torch.Tensor, bn: nn.BatchNorm2d) -> torch.Tensor:
+    """:func:`_bn_eval` in place."""
+    scale, shift = _bn_scale_shift(bn)
+    return x.mul_(scale).add_(shift)
+
+
+def conv_rows(x: torch.Tensor, conv: nn.Conv2d, pool: int = 1, pre=None, out: torch.Tensor | None = None,
+              rows: int = 64) -> torch.Tensor:
+    """``max_pool(conv(pre(x)), pool)`` of a stride-1 Keras-'same' conv with a symmetric reach, computed
+    over bands of ``rows`` output rows (``rows`` a multiple of ``pool``): each band reads its input rows
+    plus the conv's reach (zero rows past the image, as the padding), so no full-size map of the conv
+    output (or of ``pre(x)``) is ever allocated. ``out``: where to write (a view is fine)."""
+    reach = [(k - 1) * d for k, d in zip(conv.kernel_size, conv.dilation)]
+    if any(s != 1 for s in conv.stride) or any(r % 2 for r in reach) or rows % pool:
+        raise ValueError("conv_rows: stride-1 convs with an even reach, rows a multiple of pool")
+    ph, pw = reach[0] // 2, reach[1] // 2
+    b, _, height, width = x.shape
+    if out is None:
+        out = torch.empty(b, conv.out_channels, height // pool, width // pool, dtype=x.dtype, device=x.device)
+    for top in range(0, height, rows):
+        bottom = min(top + rows, height)
+        lo, hi = max(top - ph, 0), min(bottom + ph, height)
+        band = x[:, :, lo:hi]
+        if pre is not None:
+            band = pre(band)
+        band = F.pad(band, (0, 0, ph - (top - lo), ph - (hi - bottom)))
+        y = F.conv2d(band, conv.weight, conv.bias, 1, (0, pw), conv.dilation)
+        if pool > 1:
+            y = F.max_pool2d(y, pool)
+        out[:, :, top // pool:bottom // pool] = y
+    return out

@@ -272,7 +272,7 @@ def extra_loto_rows(tiles, args, log) -> list:
     ``run_loto.py --init-from``): scored like the zoo's, zero-shot and +valign, with their cost."""
     from rsadapt.zoo_sources import SOURCES
 
-    known = set(zoo.list_tags()) | set(SOURCES)
+    known = set(zoo.list_tags()) | {source.tag for source in SOURCES}
     rows = []
     for folder in sorted(p for p in LOTO_DIR.iterdir() if p.is_dir()) if LOTO_DIR.is_dir() else []:
         name = folder.name

@@ -121,18 +121,18 @@ def main(argv=None) -> int:
                      fast(lambda vol=vol, conv=conv, weight=weight, bias=bias: fastpath.fused_conv(
                          vol, conv, weight, bias, "leaky", 0.3))))
     # Buffers reused instead of fresh maps (> 32 MB: glibc mmaps each anew and the OS faults in its pages)
-    from rsadapt_dsmnet.blocks import BufferPool, factorized_conv3d
+    from rsadapt_dsmnet.blocks import factorized_conv3d
     from rsadapt_stereonet.blocks import ResidualBlock
 
     block = ResidualBlock(32, 1).eval()
     fmap = rand(1, 32, 1024, 1024, layout=torch.channels_last)
-    buf, scratch = torch.empty_like(fmap), torch.empty_like(fmap)
+    buf, pool = torch.empty_like(fmap), fastpath.BufferPool()
     rows.append(("StereoNet residual block, 32 ch, 1024²",
                  fast(lambda: block(buf.copy_(fmap))),
-                 fast(lambda: block(buf.copy_(fmap), consume=True, scratch=scratch))))
+                 fast(lambda: block(buf.copy_(fmap), consume=True, pool=pool))))
     fconv = factorized_conv3d(16, 16).eval()
     vol = rand(1, 16, 32, 256, 256, layout=torch.channels_last_3d)
-    vbuf, pool = torch.empty_like(vol), BufferPool()
+    vbuf = torch.empty_like(vol)
     rows.append(("DSMNet factorized conv, 16 ch, 32×256²",
                  fast(lambda: fconv(vbuf.copy_(vol))),
                  fast(lambda: fconv(vbuf.copy_(vol), consume=True, pool=pool))))

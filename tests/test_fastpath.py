@@ -133,13 +133,15 @@ def test_conv_add_in_place_writes_into_the_residual_and_equals_the_fresh_one():
 
 
 @pytest.mark.parametrize("dilation", [1, 4])
-def test_stereonet_block_reusing_buffers_equals_the_plain_block(dilation):
+def test_stereonet_block_reusing_buffers_equals_the_plain_block(dilation, monkeypatch):
     """StereoNet's residual blocks at inference: the output written into the input's buffer and the first
-    conv into a reused scratch map give exactly what fresh buffers give, and leave the train path alone."""
-    from rsadapt_stereonet.blocks import ResidualBlock, reusable_like
+    conv into a reused pool buffer give exactly what fresh buffers give, and leave the train path alone."""
+    from rsadapt.nn.fastpath import BufferPool
+    from rsadapt_stereonet.blocks import ResidualBlock, inference_pool
 
     if not torch.backends.mkldnn.is_available():
         pytest.skip("this PyTorch build has no oneDNN")
+    monkeypatch.setattr(BufferPool, "MIN_BYTES", 0)  # pool every map, however small
     torch.manual_seed(0)
     block = ResidualBlock(8, dilation)
     for bn in (block.conv1[1], block.conv2[1]):
@@ -149,21 +151,36 @@ def test_stereonet_block_reusing_buffers_equals_the_plain_block(dilation):
     x = torch.randn(1, 8, 20, 24).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         plain = block(x.clone())
+        pool = inference_pool(x)
+        assert pool is not None
+        pool.zeros(x.shape, x).fill_(7.0)  # whatever the buffer held before is cleared
         mine = x.clone()
-        scratch = reusable_like(mine)
-        scratch.fill_(7.0)  # whatever it held before is cleared
-        got = block(mine, consume=True, scratch=scratch)
+        got = block(mine, consume=True, pool=pool)
         assert got.data_ptr() == mine.data_ptr()
         assert torch.equal(got, plain)
-    with torch.no_grad():
-        block.train()
-        assert reusable_like(x) is not None  # no_grad inference still may; train mode never writes in place
+    assert inference_pool(x) is None  # autograd on: no pool
     block.train()
     y = x.clone().requires_grad_(True)
-    out = block(y, consume=True, scratch=torch.zeros_like(x))
+    out = block(y, consume=True, pool=BufferPool())
     assert out.data_ptr() != y.data_ptr()
     out.sum().backward()
     assert y.grad is not None
+
+
+def test_buffer_pool_hands_out_one_zeroed_buffer_per_shape_and_leaves_small_maps_alone():
+    from rsadapt.nn.fastpath import BufferPool
+
+    pool = BufferPool()
+    like = torch.empty(1)
+    big = (1, 32, 512, 512)  # exactly 32 MiB of float32
+    a = pool.zeros(big, like)
+    assert a.is_contiguous(memory_format=torch.channels_last) and not a.any()
+    a.fill_(3.0)
+    b = pool.zeros(big, like)
+    assert b.data_ptr() == a.data_ptr() and not b.any()
+    assert pool.zeros((1, 32, 512, 511), like) is None
+    assert pool.zeros((1, 8, 16, 512, 512), like).is_contiguous(memory_format=torch.channels_last_3d)
+    assert pool.worth(a) and not pool.worth(torch.empty(10))
 
 
 @pytest.mark.parametrize("arch", ["dsmnet_tiny", "dsmnet"])
@@ -172,6 +189,7 @@ def test_dsmnet_buffer_reuse_at_inference_equals_the_layer_by_layer_forward(arch
     summed into consumed inputs) predicts what the plain autograd forward predicts, and leaves the
     caller's tensors alone."""
     import rsadapt
+    from rsadapt.nn.fastpath import BufferPool
     from rsadapt_dsmnet import blocks
 
     if not torch.backends.mkldnn.is_available():
@@ -187,7 +205,7 @@ def test_dsmnet_buffer_reuse_at_inference_equals_the_layer_by_layer_forward(arch
     ref = model(left, right).disparity.detach()  # autograd on: layer by layer, no pool
     with torch.inference_mode():
         fresh = model(left, right).disparity  # the fast path, fresh buffers (these maps are small)
-    monkeypatch.setattr(blocks.BufferPool, "MIN_BYTES", 0)
+    monkeypatch.setattr(BufferPool, "MIN_BYTES", 0)
     with torch.inference_mode():
         got = model(left, right).disparity
     assert torch.equal(left, keep[0]) and torch.equal(right, keep[1])

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rsadapt.nn.fastpath import ConvBnAct, folded_cached, fused_conv, onednn_inference
+from rsadapt.nn.fastpath import BufferPool, ConvBnAct, folded_cached, fused_conv, onednn_inference
 from rsadapt.nn.tf_ops import Conv2dSame, Conv3dSame, ConvTranspose3dSame, batch_norm, resize_bilinear
 
 # keras.layers.LeakyReLU() default (tf.keras 2.x): alpha = 0.3.
@@ -88,9 +88,9 @@ class FactorizedConv3d(nn.Sequential):
     second with BN folded and the activation fused run as two oneDNN primitives on channels-last volumes
     (:mod:`rsadapt.nn.fastpath`), elsewhere the layers in turn."""
 
-    def forward(self, x: torch.Tensor, consume: bool = False, pool: "BufferPool | None" = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, consume: bool = False, pool: BufferPool | None = None) -> torch.Tensor:
         """``consume``: ``x`` is not needed afterwards, so at inference the output may take its buffer;
-        ``pool``: where the intermediate volume finds a buffer to reuse (see :class:`BufferPool`)."""
+        ``pool``: where the intermediate volume finds a buffer to reuse (see :class:`rsadapt.nn.fastpath.BufferPool`)."""
         conv_d, conv_hw, bn, act = self
         if bn.training or not onednn_inference(x):
             return act(bn(conv_hw(conv_d(x))))
@@ -99,43 +99,11 @@ class FactorizedConv3d(nn.Sequential):
         mid = pool.zeros(shape, x) if pool is not None else None
         y = fused_conv(x, conv_d, conv_d.weight, None, None, 0.0, add=mid, add_inplace=mid is not None)
         into = None
-        if consume and pool is not None and tuple(x.shape) == (x.shape[0], conv_hw.out_channels, *x.shape[2:]) \
-                and pool.worth(x) and x.is_contiguous(memory_format=torch.channels_last_3d):
+        if consume and pool is not None and x.shape[1] == conv_hw.out_channels and pool.worth(x) \
+                and x.is_contiguous(memory_format=torch.channels_last_3d):
             into = x.zero_()
         return fused_conv(y, conv_hw, weight, bias, "leaky", float(act.negative_slope), add=into,
                           add_inplace=into is not None)
-
-
-class BufferPool:
-    """Buffers reused across the layers of one inference call, for maps large enough that a fresh
-    allocation is a fresh ``mmap`` (glibc maps blocks above 32 MB anew each time): the OS faults in and
-    clears every page of every such map, on a 2-core CPU a quarter of DSMNet's forward. A layer takes a
-    zeroed buffer of the shape it needs and sums its output into it (oneDNN's in-place sum), which costs
-    one clearing pass instead of the page faults. Smaller maps are left to the allocator."""
-
-    MIN_BYTES = 32 * 2**20
-
-    def __init__(self) -> None:
-        self._free: dict[tuple, torch.Tensor] = {}
-
-    def worth(self, like: torch.Tensor) -> bool:
-        return like.numel() * like.element_size() >= self.MIN_BYTES
-
-    def zeros(self, shape, like: torch.Tensor) -> torch.Tensor | None:
-        """A zeroed channels-last buffer of ``shape`` (the same one each call for a shape), or None when
-        the map is small enough for the allocator."""
-        shape = tuple(shape)
-        numel = 1
-        for n in shape:
-            numel *= n
-        if numel * like.element_size() < self.MIN_BYTES:
-            return None
-        buf = self._free.get(shape)
-        if buf is None:
-            fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
-            buf = self._free[shape] = torch.empty(shape, dtype=like.dtype, device=like.device).contiguous(
-                memory_format=fmt)
-        return buf.zero_()
 
 
 def factorized_conv3d(in_ch: int, out_ch: int) -> nn.Sequential:
@@ -153,7 +121,7 @@ class ResBlock(nn.Module):
         self.conv1 = conv_bn(channels, channels, 3, dilation=dilation, act="relu")
         self.conv2 = conv_bn(channels, channels, 3, dilation=dilation, act=None)
 
-    def forward(self, x: torch.Tensor, pool: "BufferPool | None" = None, consume: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pool: BufferPool | None = None, consume: bool = False) -> torch.Tensor:
         """At inference, ``pool``: the first conv's output goes to a reused buffer of the pool;
         ``consume`` (with a pool): ``x`` is the caller's last use of its map, so the output is summed
         into ``x``'s buffer."""

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rsadapt.nn.fastpath import folded_cached, fused_conv, onednn_inference
+from rsadapt.nn.fastpath import BufferPool, folded_cached, fused_conv, onednn_inference
 from rsadapt.nn.tf_ops import Conv2dSame, Conv3dSame, batch_norm, pad_same, resize_bilinear
 
 # stereonet_config.py: LeakyReLU(alpha=0.2) everywhere a leaky activation is used.
@@ -34,11 +34,9 @@ def conv_same(conv: nn.Module, x: torch.Tensor, weight: torch.Tensor, bias: torc
     return op(pad_same(x, k, s, d), weight, bias, s, 0, d)
 
 
-def reusable_like(x: torch.Tensor) -> torch.Tensor | None:
-    """A scratch map for :meth:`ResidualBlock.forward` at oneDNN inference (channels-last), else None."""
-    if torch.is_grad_enabled() or not onednn_inference(x) or not x.is_contiguous(memory_format=torch.channels_last):
-        return None
-    return torch.empty_like(x, memory_format=torch.channels_last)
+def inference_pool(x: torch.Tensor) -> BufferPool | None:
+    """A :class:`BufferPool` for the residual blocks at oneDNN inference, else None."""
+    return BufferPool() if not torch.is_grad_enabled() and onednn_inference(x) else None
 
 
 class ConvBn(nn.Sequential):
@@ -86,15 +84,12 @@ class ResidualBlock(nn.Module):
         self.conv1 = ConvBn(Conv2dSame(channels, channels, 3, dilation=dilation, bias=False), channels, "leaky")
         self.conv2 = ConvBn(Conv2dSame(channels, channels, 3, dilation=dilation, bias=False), channels, "leaky")
 
-    def forward(self, x: torch.Tensor, consume: bool = False, scratch: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, consume: bool = False, pool: BufferPool | None = None) -> torch.Tensor:
         """``consume``: ``x`` is not needed after the block, so at inference its buffer takes the output;
-        ``scratch``: a channels-last map of ``x``'s shape that the first conv may write into (zeroed, then
-        summed into). Both spare fresh full-size buffers, whose pages the OS would fault in and clear on
-        every call: on a 2-core CPU that costs more than the zeroing."""
-        if scratch is not None and not torch.is_grad_enabled():
-            mid = self.conv1(x, add=scratch.zero_(), add_inplace=True)
-        else:
-            mid = self.conv1(x)
+        ``pool``: where the first conv finds a reused buffer for a large map. Both spare fresh full-size
+        buffers, whose pages the OS would fault in and clear on every call."""
+        mid = pool.zeros(x.shape, x) if pool is not None and not torch.is_grad_enabled() else None
+        mid = self.conv1(x, add=mid, add_inplace=True) if mid is not None else self.conv1(x)
         return self.conv2(mid, add=x, add_inplace=consume)  # the residual is added before the 2nd activation
 
 
@@ -111,9 +106,9 @@ class FeatureExtractor(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self.down:
             x = layer(x)
-        scratch = reusable_like(x)
+        pool = inference_pool(x)
         for block in self.res:
-            x = block(x, consume=True, scratch=scratch)  # x is this tower's own map
+            x = block(x, consume=True, pool=pool)  # x is this tower's own map
         return self.head(x)
 
 
@@ -158,7 +153,7 @@ class Refinement(nn.Module):
         size = image.shape[-2:]
         disparity = resize_bilinear(coarse, size) * (size[0] / coarse.shape[-2])
         x = self.conv_in(torch.cat([disparity, image], dim=1))
-        scratch = reusable_like(x)
+        pool = inference_pool(x)
         for block in self.res:
-            x = block(x, consume=True, scratch=scratch)
+            x = block(x, consume=True, pool=pool)
         return self.head(x) + disparity

@@ -22,6 +22,7 @@ runs, at inference, as one fused primitive on channels-last maps.
 from __future__ import annotations
 
 import itertools
+import math
 
 import torch
 import torch.nn.functional as F
@@ -234,6 +235,36 @@ def _planes_conv(x, weight, bias, padding, stride, dilation, act, slope, into=No
     out = conv_pointwise(planes, weight.squeeze(2), bias, padding[1:], stride[1:], dilation[1:], 1, act, slope)
     o, ho, wo = out.shape[1:]
     return channels_last(out).permute(0, 2, 3, 1).reshape(b, d, ho, wo, o).permute(0, 4, 1, 2, 3)
+
+
+class BufferPool:
+    """Buffers reused across the layers of one inference call, for maps large enough that a fresh
+    allocation is a fresh ``mmap`` (glibc maps blocks above 32 MB anew each time): the OS faults in and
+    clears every page of every such map, on a 2-core CPU a quarter of a 1024² forward. A layer takes a
+    zeroed buffer of the shape it needs and sums its output into it (:func:`conv_add_`, oneDNN's in-place
+    sum), which costs one clearing pass instead of the page faults. Smaller maps are left to the
+    allocator (``zeros`` returns None)."""
+
+    MIN_BYTES = 32 * 2**20
+
+    def __init__(self) -> None:
+        self._free: dict[tuple, torch.Tensor] = {}
+
+    def worth(self, like: torch.Tensor) -> bool:
+        return like.numel() * like.element_size() >= self.MIN_BYTES
+
+    def zeros(self, shape, like: torch.Tensor) -> torch.Tensor | None:
+        """A zeroed channels-last buffer of ``shape`` with ``like``'s dtype and device (the same one on
+        every call for a shape), or None when such a map is small enough for the allocator."""
+        shape = tuple(shape)
+        if math.prod(shape) * like.element_size() < self.MIN_BYTES:
+            return None
+        buf = self._free.get(shape)
+        if buf is None:
+            fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+            buf = self._free[shape] = torch.empty(shape, dtype=like.dtype, device=like.device,
+                                                  memory_format=fmt)
+        return buf.zero_()
 
 
 class ConvBnAct(nn.Sequential):

@@ -376,10 +376,7 @@ def _load_sources(location: str, spec: str, *, only, exclude, bands, use_gt: boo
             sources.append(_Source(ident, raw.astype(np.float32), None, None, bit_depth_of(raw.dtype)))
     if not sources:
         raise RsadaptError(f"{spec}: no source image under {root} (after only/exclude)")
-    counts = {s.image.shape[2] for s in sources}
-    if len(counts) > 1:
-        raise RsadaptError(f"{spec}: source images differ in band count {sorted(counts)}; select bands with ?bands=")
-    return sources
+    return sources  # the caller checks that every source (of every folder) has the same band count
 
 
 def _tile_set(value: str | None) -> set[str]:

@@ -57,6 +57,19 @@ def load_tiles(data: str):
     return [ds[i] for i in range(len(ds))]
 
 
+def shared_tiles_or_none(script: str):
+    """The four shared tiles for a benchmark that reads them (one thread unless OMP_NUM_THREADS says
+    otherwise), or None after a one-line message when ../shared is absent."""
+    import os
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    data = ROOT.parent / "shared" / "data" / "us3d-jax"
+    if not data.is_dir():
+        print(f"{script}: no shared tiles at {data}", file=sys.stderr)
+        return None
+    return load_tiles(str(data))
+
+
 def hwc(t: torch.Tensor) -> np.ndarray:
     return t.numpy().transpose(1, 2, 0)
 

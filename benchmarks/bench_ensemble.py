@@ -10,7 +10,6 @@ the per-pixel mean and median of those predictions. The imported models must be 
 """
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
@@ -26,12 +25,9 @@ from rsadapt.tta import predict_with_tta  # noqa: E402
 
 
 def main() -> int:
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    data = B.ROOT.parent / "shared" / "data" / "us3d-jax"
-    if not data.is_dir():
-        print(f"bench_ensemble: no shared tiles at {data}", file=sys.stderr)
+    tiles = B.shared_tiles_or_none("bench_ensemble")
+    if tiles is None:
         return 2
-    tiles = B.load_tiles(str(data))
     adapted_dirs = {s["meta"]["id"]: B.LOTO_DIR / "dsmnet.us3d" / s["meta"]["id"] / "adapted" for s in tiles}
     missing = [str(p) for p in adapted_dirs.values() if not (p / "card.json").is_file()]
     if missing:

@@ -20,7 +20,6 @@ left-right consistent right-view prediction, vertical-flip averaging) does to th
 """
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
@@ -53,12 +52,9 @@ def debiased(pred: np.ndarray, gt: np.ndarray) -> dict:
 
 
 def main() -> int:
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    data = B.ROOT.parent / "shared" / "data" / "us3d-jax"
-    if not data.is_dir():
-        print(f"bench_gt_offsets: no shared tiles at {data}", file=sys.stderr)
+    tiles = B.shared_tiles_or_none("bench_gt_offsets")
+    if tiles is None:
         return 2
-    tiles = B.load_tiles(str(data))
     ids = [s["meta"]["id"] for s in tiles]
     preds: dict[str, dict[str, np.ndarray]] = {}
 
@@ -72,13 +68,14 @@ def main() -> int:
         for s in tiles:
             model = zoo.load_model(local_dir(folds[s["meta"]["id"]])).eval()
             preds[f"{LOTO_TAG} LOTO fold"][s["meta"]["id"]] = _predict(model, s)
+    published = {}
     for tag in PUBLISHED:
         try:
-            model = zoo.load_model(tag).eval()
+            published[tag] = zoo.load_model(tag).eval()
         except RsadaptError as exc:
             print(f"(skipped {tag}: {exc})")
             continue
-        preds[tag] = {s["meta"]["id"]: _predict(model, s) for s in tiles}
+        preds[tag] = {s["meta"]["id"]: _predict(published[tag], s) for s in tiles}
 
     print("median signed error (prediction − LiDAR), px")
     print(f"{'matcher':40s} " + " ".join(f"{t:>16s}" for t in ids))
@@ -101,13 +98,14 @@ def main() -> int:
         print(f"{t:18s} {a['epe']:7.3f} {100 * a['d1_abs3']:6.2f} {b['epe']:7.3f} {100 * b['d1_abs3']:6.2f}")
     m = np.mean(rows, axis=0)
     print(f"{'image mean':18s} {m[0]:7.3f} {100 * m[1]:6.2f} {m[2]:7.3f} {100 * m[3]:6.2f}")
-    if best in PUBLISHED:
-        post_processing(zoo.load_model(best).eval(), best, tiles)
+    if best in published:
+        post_processing(published[best], best, tiles, preds[best])
     return 0
 
 
-def post_processing(model, name: str, tiles) -> None:
-    """Label-free post-processing of the best model's valign prediction: does any of it close the gap?"""
+def post_processing(model, name: str, tiles, predicted: dict[str, np.ndarray]) -> None:
+    """Label-free post-processing of the best model's valign prediction (``predicted``): does any of it
+    close the gap?"""
     import cv2
 
     from rsadapt.tta import align_right
@@ -124,8 +122,8 @@ def post_processing(model, name: str, tiles) -> None:
         t = s["meta"]["id"]
         left = s["left"][None].float()
         right, _ = align_right(model, left, s["right"][None].float(), int(s["meta"]["bit_depth"]))
+        dl = predicted[t]
         with torch.inference_mode():
-            dl = model(left, right).disparity[0, 0].numpy()
             dr = model.predict_right(left, right).disparity[0, 0].numpy()
             dv = torch.flip(model(torch.flip(left, (-2,)), torch.flip(right, (-2,))).disparity, (-2,))[0, 0].numpy()
         variants["as predicted"][t] = dl

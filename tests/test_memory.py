@@ -53,11 +53,10 @@ def test_bad_keep_memory_env_is_one_line_error_from_the_cli(monkeypatch):
     monkeypatch.setenv("RSADAPT_KEEP_MEMORY", "maybe")
     with pytest.raises(RsadaptError, match="RSADAPT_KEEP_MEMORY='maybe'"):
         keep_memory_requested()
-    env = {"RSADAPT_KEEP_MEMORY": "maybe", "PATH": ""}
     import os
 
     done = subprocess.run([sys.executable, "-m", "rsadapt", "models"], capture_output=True, text=True,
-                          env={**os.environ, **env})
+                          env={**os.environ, "RSADAPT_KEEP_MEMORY": "maybe"})
     assert done.returncode == 2
     assert done.stderr.strip().splitlines() == ["rsadapt: error: RSADAPT_KEEP_MEMORY='maybe' must be 1/0, true/false, yes/no"]
     ok = subprocess.run([sys.executable, "-m", "rsadapt", "--keep-memory", "models"], capture_output=True, text=True)
